@@ -1,0 +1,125 @@
+"""The ``cvd`` command line. Each sub-command mirrors one config dataclass."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import EXIT_USAGE, CvdError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's one-line error format."""
+
+    def error(self, message: str):
+        sys.stderr.write(f"cvd: error: {message}\nhint: see '{self.prog} --help'\n")
+        sys.exit(EXIT_USAGE)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x360, got {text!r}")
+    return w, h
+
+
+def _cmd_synth(args) -> int:
+    from .synth import SynthConfig, render_clip
+
+    w, h = args.size
+    config = SynthConfig(scene=args.scene, frames=args.frames, width=w, height=h, fps=args.fps, seed=args.seed,
+                         moving_objects=args.moving_objects, noise=args.noise, blur=args.blur, jerk=args.jerk,
+                         hfov=args.hfov)
+    result = render_clip(config, args.out, overwrite=args.overwrite, progress=not args.quiet)
+    print(f"wrote {config.frames} frames of '{config.scene}' to {result.root}")
+    return 0
+
+
+def _cmd_eval(args) -> int:
+    from .metrics import evaluate, format_table
+    from .result import write_json_atomic
+
+    metrics = evaluate(args.pred, args.gt)
+    print(format_table(metrics))
+    if args.json:
+        write_json_atomic(Path(args.json), metrics)
+    return 0
+
+
+def _cmd_process(args) -> int:
+    raise CvdError("'cvd process' is not yet available in this version",
+                   hint="render a test clip with 'cvd synth' and compare results with 'cvd eval'")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="cvd", description="Consistent video depth: flicker-free depth maps and point clouds from hand-held clips.")
+    parser.add_argument("--version", action="version", version=f"cvd {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show Python tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    p = sub.add_parser("synth", help="render a synthetic hand-held clip with exact depth and poses",
+                       description="Render a clip with ground-truth depth and cameras into a result folder (plus video.mp4).")
+    p.add_argument("out", type=Path, help="output folder")
+    p.add_argument("--scene", default="room", choices=["room", "orbit", "street"], help="scene kind (default: room)")
+    p.add_argument("--frames", type=int, default=60, help="number of frames (default: 60)")
+    p.add_argument("--size", type=_size, default=(640, 360), metavar="WxH", help="frame size (default: 640x360)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of video.mp4 and the timestamps (default: 30)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same clip (default: 0)")
+    p.add_argument("--moving-objects", type=int, default=0, metavar="K",
+                   help="number of independently moving rigid objects; writes masks/ (default: 0)")
+    p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
+                   help="Gaussian sensor noise, sigma in 8-bit levels (default: 0)")
+    p.add_argument("--blur", action="store_true", help="motion blur over one frame interval")
+    p.add_argument("--jerk", action="store_true", help="add one sudden rotational jerk of the camera")
+    p.add_argument("--hfov", type=float, default=None, metavar="DEG",
+                   help="horizontal field of view in degrees (default: drawn from the seed in [55, 70])")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("eval", help="compare a result folder with ground truth",
+                       description="Depth, consistency and pose metrics of PRED against GT (frames matched by source_index).")
+    p.add_argument("pred", type=Path, help="result folder to evaluate")
+    p.add_argument("gt", type=Path, help="ground-truth result folder (e.g. written by cvd synth)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics as JSON")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("process", help="consistent depth for a video or image folder (not yet available)",
+                       description="Run the full pipeline on a clip.")
+    p.add_argument("input", type=Path, help="video file or folder of images")
+    p.set_defaults(func=_cmd_process)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return args.func(args)
+    except CvdError as exc:
+        if args.debug:
+            raise
+        sys.stderr.write(f"cvd: error: {exc.message}\n")
+        if exc.hint:
+            sys.stderr.write(f"hint: {exc.hint}\n")
+        return exc.code
+    except KeyboardInterrupt:
+        sys.stderr.write("cvd: interrupted\n")
+        return 130
+    except Exception as exc:  # an unexpected failure: short message unless --debug
+        if args.debug:
+            raise
+        sys.stderr.write(f"cvd: error: internal error: {type(exc).__name__}: {exc}\n"
+                         "hint: rerun with --debug for the traceback and report it\n")
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

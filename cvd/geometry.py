@@ -1,0 +1,136 @@
+"""Pinhole camera geometry: pure, batched torch functions.
+
+Conventions: OpenCV camera axes (x right, y down, z forward); pixel centres at
+integer coordinates; poses are ``cam_from_world`` (4, 4) matrices; depth is z
+along the optical axis and 0 marks an invalid pixel.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """(H, W, 2) pixel coordinates (x, y)."""
+    y, x = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype),
+        torch.arange(width, device=device, dtype=dtype),
+        indexing="ij",
+    )
+    return torch.stack([x, y], dim=-1)
+
+
+def unproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Back-project every pixel.
+
+    Args:
+        depth: (B, H, W) z-depth.
+        K: (B, 3, 3) intrinsics.
+    Returns:
+        (B, H, W, 3) points in the camera frame.
+    """
+    B, H, W = depth.shape
+    uv = pixel_grid(H, W, depth.device, depth.dtype)
+    fx, fy = K[:, 0, 0].view(B, 1, 1), K[:, 1, 1].view(B, 1, 1)
+    cx, cy = K[:, 0, 2].view(B, 1, 1), K[:, 1, 2].view(B, 1, 1)
+    x = (uv[..., 0] - cx) / fx * depth
+    y = (uv[..., 1] - cy) / fy * depth
+    return torch.stack([x, y, depth], dim=-1)
+
+
+def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply (B, 4, 4) rigid transforms to (B, ..., 3) points."""
+    B = points.shape[0]
+    flat = points.reshape(B, -1, 3)
+    out = flat @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+    return out.reshape(points.shape)
+
+
+def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project (B, ..., 3) camera-frame points with (B, 3, 3) intrinsics.
+
+    Returns:
+        uv: (B, ..., 2) pixel coordinates; z: (B, ...) depth of each point.
+    """
+    B = points.shape[0]
+    flat = points.reshape(B, -1, 3)
+    z = flat[..., 2]
+    zs = torch.where(z.abs() < eps, torch.full_like(z, eps), z)
+    u = K[:, 0, 0, None] * flat[..., 0] / zs + K[:, 0, 2, None]
+    v = K[:, 1, 1, None] * flat[..., 1] / zs + K[:, 1, 2, None]
+    uv = torch.stack([u, v], dim=-1)
+    return uv.reshape(*points.shape[:-1], 2), z.reshape(points.shape[:-1])
+
+
+def relative_pose(cam_from_world_src: torch.Tensor, cam_from_world_dst: torch.Tensor) -> torch.Tensor:
+    """(B, 4, 4) transform taking source-camera points into the destination camera."""
+    return cam_from_world_dst @ torch.linalg.inv(cam_from_world_src)
+
+
+def reproject(
+    depth_src: torch.Tensor, K_src: torch.Tensor, K_dst: torch.Tensor, dst_from_src: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Move every source pixel into the destination camera.
+
+    Args:
+        depth_src: (B, H, W); K_src, K_dst: (B, 3, 3); dst_from_src: (B, 4, 4).
+    Returns:
+        uv: (B, H, W, 2) destination pixel coordinates; z: (B, H, W) depth there.
+    """
+    points = transform_points(dst_from_src, unproject(depth_src, K_src))
+    return project(points, K_dst)
+
+
+def sample(image: torch.Tensor, uv: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """Sample (B, C, H, W) images at (B, h, w, 2) pixel coordinates.
+
+    Returns (B, C, h, w); samples outside the image are 0.
+    """
+    H, W = image.shape[-2:]
+    grid = torch.stack(
+        [2.0 * uv[..., 0] / max(W - 1, 1) - 1.0, 2.0 * uv[..., 1] / max(H - 1, 1) - 1.0], dim=-1
+    ).to(image.dtype)
+    return F.grid_sample(image, grid, mode=mode, padding_mode="zeros", align_corners=True)
+
+
+def in_image(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(B, ...) mask of pixel coordinates inside an image of the given size."""
+    x, y = uv[..., 0], uv[..., 1]
+    return (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+
+
+def rigid_flow(
+    depth_src: torch.Tensor,
+    depth_dst: torch.Tensor,
+    K_src: torch.Tensor,
+    K_dst: torch.Tensor,
+    dst_from_src: torch.Tensor,
+    rel_tol: float = 0.02,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Optical flow induced by depth and camera motion, with a visibility mask.
+
+    A source pixel is visible in the destination when it lands inside the image
+    in front of the camera and its reprojected depth agrees with the
+    destination depth (bilinearly sampled) within ``rel_tol``.
+
+    Args:
+        depth_src: (B, H, W); depth_dst: (B, H', W').
+    Returns:
+        flow: (B, H, W, 2); z: (B, H, W) reprojected depth; visible: (B, H, W) bool.
+    """
+    uv, z = reproject(depth_src, K_src, K_dst, dst_from_src)
+    H, W = depth_src.shape[-2:]
+    flow = uv - pixel_grid(H, W, depth_src.device, depth_src.dtype)
+    Hd, Wd = depth_dst.shape[-2:]
+    valid_dst = (depth_dst > 0).to(depth_dst.dtype)
+    d_at = sample(depth_dst[:, None], uv)[:, 0]
+    v_at = sample(valid_dst[:, None], uv)[:, 0]
+    visible = (
+        (depth_src > 0)
+        & (z > 0)
+        & in_image(uv, Hd, Wd)
+        & (v_at > 0.999)
+        & ((z - d_at).abs() <= rel_tol * d_at)
+    )
+    return flow, z, visible

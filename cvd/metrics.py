@@ -1,0 +1,242 @@
+"""Depth, multi-view consistency and pose metrics, and ``cvd eval``.
+
+Depth is aligned with **one scale per sequence** (median ratio over all valid
+pixels of all frames); per-frame alignment is reported only as a secondary
+figure because it hides flicker.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from . import geometry
+from .errors import CvdError
+from .result import Cameras, ResultFolder
+
+CONSISTENCY_GAPS = (1, 4, 16)
+VISIBILITY_TOL = 0.02
+
+
+def depth_errors(pred: np.ndarray, gt: np.ndarray) -> dict:
+    """Standard errors over 1-D arrays of already aligned, valid depths."""
+    ratio = np.maximum(pred / gt, gt / pred)
+    diff = pred - gt
+    return {
+        "abs_rel": float(np.mean(np.abs(diff) / gt)),
+        "sq_rel": float(np.mean(diff**2 / gt)),
+        "rmse": float(np.sqrt(np.mean(diff**2))),
+        "rmse_log": float(np.sqrt(np.mean((np.log(pred) - np.log(gt)) ** 2))),
+        "delta1": float(np.mean(ratio < 1.25)),
+        "delta2": float(np.mean(ratio < 1.25**2)),
+        "delta3": float(np.mean(ratio < 1.25**3)),
+    }
+
+
+def _valid(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    return np.isfinite(pred) & np.isfinite(gt) & (pred > 0) & (gt > 0)
+
+
+def median_scale(preds: list[np.ndarray], gts: list[np.ndarray]) -> float:
+    """Median of gt / pred over the valid pixels of all given frames."""
+    ratios = np.concatenate([(g / p)[_valid(p, g)] for p, g in zip(preds, gts)])
+    if ratios.size == 0:
+        raise CvdError("no pixel is valid in both prediction and ground truth", hint="check that the depth maps are not all zero")
+    return float(np.median(ratios))
+
+
+def depth_metrics(preds: list[np.ndarray], gts: list[np.ndarray]) -> dict:
+    """Errors after one scale per sequence, plus AbsRel/delta1 after per-frame scales."""
+    scale = median_scale(preds, gts)
+    p_all = np.concatenate([(p * scale)[_valid(p, g)] for p, g in zip(preds, gts)])
+    g_all = np.concatenate([g[_valid(p, g)] for p, g in zip(preds, gts)])
+    seq = depth_errors(p_all, g_all)
+    pf_p, pf_g = [], []
+    for p, g in zip(preds, gts):
+        m = _valid(p, g)
+        if m.any():
+            pf_p.append(p[m] * np.median(g[m] / p[m]))
+            pf_g.append(g[m])
+    pf = depth_errors(np.concatenate(pf_p), np.concatenate(pf_g))
+    coverage = float(np.mean(np.concatenate([_valid(p, g)[g > 0] for p, g in zip(preds, gts)])))
+    return {"scale": scale, "sequence": seq, "per_frame": {k: pf[k] for k in ("abs_rel", "delta1")},
+            "coverage": coverage}
+
+
+def consistency_error(
+    preds: list[np.ndarray],
+    gts: list[np.ndarray],
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    gaps=CONSISTENCY_GAPS,
+) -> dict:
+    """Multi-view consistency of (already scaled) predicted depth.
+
+    For pairs (i, i+g): unproject prediction i with the reference cameras, move
+    into frame j, project; where ground truth says the point is visible in j,
+    take |z_i->j - d_j(p)| / d_j(p) with d_j the prediction, sampled bilinearly.
+
+    Args:
+        preds, gts: N arrays (H, W); K: (N, 3, 3); cam_from_world: (N, 4, 4).
+    Returns:
+        {"mean": over all pixels of all pairs, "per_gap": {g: mean}, "pixels": count}
+    """
+    per_gap, total, count = {}, 0.0, 0
+    n = len(preds)
+    for g in gaps:
+        idx = [(i, i + g) for i in range(n - g)]
+        if not idx:
+            continue
+        s_sum, s_cnt = 0.0, 0
+        for i, j in idx:
+            t = lambda a: torch.from_numpy(np.asarray(a, np.float64))[None]
+            dst_from_src = geometry.relative_pose(t(cam_from_world[i]), t(cam_from_world[j]))
+            _, _, visible = geometry.rigid_flow(t(gts[i]), t(gts[j]), t(K[i]), t(K[j]), dst_from_src, VISIBILITY_TOL)
+            uv, z = geometry.reproject(t(preds[i]), t(K[i]), t(K[j]), dst_from_src)
+            d_j = t(preds[j])
+            d_at = geometry.sample(d_j[:, None], uv)[:, 0]
+            ok_j = geometry.sample((d_j > 0).double()[:, None], uv)[:, 0] > 0.999
+            m = visible & (t(preds[i]) > 0) & geometry.in_image(uv, *d_j.shape[-2:]) & ok_j & (d_at > 0)
+            if m.any():
+                err = ((z - d_at).abs() / d_at)[m]
+                s_sum += float(err.sum())
+                s_cnt += int(m.sum())
+        per_gap[g] = s_sum / s_cnt if s_cnt else float("nan")
+        total += s_sum
+        count += s_cnt
+    return {"mean": total / count if count else float("nan"), "per_gap": per_gap, "pixels": count}
+
+
+def camera_centres(cam_from_world: np.ndarray) -> np.ndarray:
+    """(N, 3) camera centres of (N, 4, 4) poses."""
+    R, t = cam_from_world[:, :3, :3], cam_from_world[:, :3, 3]
+    return -np.einsum("nji,nj->ni", R, t)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising ||dst - (s R src + t)|| for (N, 3) points."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var = (xs**2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var) if var > 0 else 1.0
+    return s, R, mu_d - s * R @ mu_s
+
+
+def _angle_deg(R: np.ndarray) -> np.ndarray:
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def pose_metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
+    """Relative-rotation error over all frame pairs and ATE after Sim(3) alignment.
+
+    ATE is the RMSE of camera centres, also given in % of the trajectory extent
+    (diagonal of the bounding box of the ground-truth centres).
+    """
+    Rp, Rg = pred[:, :3, :3], gt[:, :3, :3]
+    i, j = np.triu_indices(len(pred), k=1)
+    rel_p = Rp[j] @ Rp[i].transpose(0, 2, 1)
+    rel_g = Rg[j] @ Rg[i].transpose(0, 2, 1)
+    rot = _angle_deg(rel_p @ rel_g.transpose(0, 2, 1))
+    cp, cg = camera_centres(pred), camera_centres(gt)
+    s, R, t = umeyama(cp, cg)
+    residual = np.linalg.norm(cg - (s * cp @ R.T + t), axis=1)
+    extent = float(np.linalg.norm(cg.max(0) - cg.min(0)))
+    ate = float(np.sqrt(np.mean(residual**2)))
+    return {
+        "rotation_error_deg_mean": float(rot.mean()) if rot.size else 0.0,
+        "rotation_error_deg_median": float(np.median(rot)) if rot.size else 0.0,
+        "ate": ate,
+        "ate_percent": 100.0 * ate / extent if extent > 0 else 0.0,
+        "trajectory_extent": extent,
+    }
+
+
+@dataclass
+class _Matched:
+    pred_depth: list
+    gt_depth: list
+    K: np.ndarray  # reference intrinsics on the prediction's grid
+    gt_poses: np.ndarray
+    pred_poses: np.ndarray
+    registered: np.ndarray
+
+
+def _gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth resized to a prediction grid that covers the same field of view."""
+    H, W = depth.shape
+    if (W, H) == (width, height):
+        return depth, K
+    sx, sy = width / W, height / H
+    A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT), A @ K
+
+
+def _match(pred: ResultFolder, gt: ResultFolder) -> _Matched:
+    pc, gc = pred.read_cameras(), gt.read_cameras()
+    if abs(pc.width / pc.height - gc.width / gc.height) > 0.01 * gc.width / gc.height:
+        raise CvdError(
+            f"aspect ratios differ: prediction {pc.width}x{pc.height}, ground truth {gc.width}x{gc.height}",
+            hint="evaluate results whose frames cover the same field of view",
+        )
+    by_index = {f.source_index: f for f in gc.frames}
+    pairs = [(pf, by_index[pf.source_index]) for pf in pc.frames if pf.source_index in by_index]
+    if len(pairs) < 2:
+        raise CvdError("fewer than 2 frames of the prediction match ground-truth frames by source_index",
+                       hint="compare results made from the same clip")
+    pd, gd, Ks = [], [], []
+    for pf, gf in pairs:
+        p = pred.read_depth(pf.name)
+        if p.shape != (pc.height, pc.width):
+            raise CvdError(f"depth {pf.name} has shape {p.shape}, cameras.json says {pc.height}x{pc.width}")
+        g, K = _gt_on_grid(gt.read_depth(gf.name), gf.K, pc.width, pc.height)
+        pd.append(p)
+        gd.append(g)
+        Ks.append(K)
+    return _Matched(pd, gd, np.stack(Ks), np.stack([g.cam_from_world for _, g in pairs]),
+                    np.stack([p.cam_from_world for p, _ in pairs]), np.array([p.registered for p, _ in pairs]))
+
+
+def evaluate(pred_dir, gt_dir) -> dict:
+    """All metrics of a result folder against a ground-truth folder."""
+    pred, gt = ResultFolder(pred_dir).require(), ResultFolder(gt_dir).require()
+    m = _match(pred, gt)
+    depth = depth_metrics(m.pred_depth, m.gt_depth)
+    scaled = [p * depth["scale"] for p in m.pred_depth]
+    consistency = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses)
+    n_gt = len(gt.read_cameras().frames)
+    poses = {"registered_fraction": float(m.registered.sum()) / n_gt}
+    if m.registered.sum() >= 3:
+        poses.update(pose_metrics(m.pred_poses[m.registered], m.gt_poses[m.registered]))
+    return {"frames": len(m.pred_depth), "depth": depth, "consistency": consistency, "poses": poses}
+
+
+def format_table(metrics: dict) -> str:
+    """A short human-readable table of :func:`evaluate`'s output."""
+    d, c, p = metrics["depth"], metrics["consistency"], metrics["poses"]
+    s = d["sequence"]
+    lines = [
+        f"frames evaluated        {metrics['frames']}",
+        f"depth coverage          {d['coverage']:.3f}",
+        f"sequence scale          {d['scale']:.4g}",
+        "depth (one scale per sequence)",
+        "  " + "  ".join(f"{k:>8s}" for k in s),
+        "  " + "  ".join(f"{v:8.4f}" for v in s.values()),
+        f"depth (per-frame scale) abs_rel {d['per_frame']['abs_rel']:.4f}  delta1 {d['per_frame']['delta1']:.4f}",
+        "consistency error       " + f"{c['mean']:.4f}  ("
+        + ", ".join(f"gap {g}: {v:.4f}" for g, v in c["per_gap"].items()) + ")",
+        f"registered frames       {p['registered_fraction']:.3f}",
+    ]
+    if "ate" in p:
+        lines.append(f"rotation error (deg)    mean {p['rotation_error_deg_mean']:.3f}  median {p['rotation_error_deg_median']:.3f}")
+        lines.append(f"ATE                     {p['ate']:.4g}  ({p['ate_percent']:.3f} % of extent)")
+    return "\n".join(lines)

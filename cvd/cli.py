@@ -107,8 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             raise
         sys.stderr.write(f"cvd: error: {exc.message}\n")
-        if exc.hint:
-            sys.stderr.write(f"hint: {exc.hint}\n")
+        sys.stderr.write(f"hint: {exc.hint or f'see cvd {args.command} --help'}\n")
         return exc.code
     except KeyboardInterrupt:
         sys.stderr.write("cvd: interrupted\n")

@@ -72,6 +72,7 @@ def consistency_error(
     K: np.ndarray,
     cam_from_world: np.ndarray,
     gaps=CONSISTENCY_GAPS,
+    chunk: int = 8,
 ) -> dict:
     """Multi-view consistency of (already scaled) predicted depth.
 
@@ -85,26 +86,27 @@ def consistency_error(
         {"mean": over all pixels of all pairs, "per_gap": {g: mean}, "pixels": count}
     """
     per_gap, total, count = {}, 0.0, 0
-    n = len(preds)
+    D = torch.from_numpy(np.stack(preds).astype(np.float64))
+    G = torch.from_numpy(np.stack(gts).astype(np.float64))
+    Kt = torch.from_numpy(np.asarray(K, np.float64))
+    Pt = torch.from_numpy(np.asarray(cam_from_world, np.float64))
+    H, W = D.shape[-2:]
     for g in gaps:
-        idx = [(i, i + g) for i in range(n - g)]
-        if not idx:
-            continue
         s_sum, s_cnt = 0.0, 0
-        for i, j in idx:
-            t = lambda a: torch.from_numpy(np.asarray(a, np.float64))[None]
-            dst_from_src = geometry.relative_pose(t(cam_from_world[i]), t(cam_from_world[j]))
-            _, _, visible = geometry.rigid_flow(t(gts[i]), t(gts[j]), t(K[i]), t(K[j]), dst_from_src, VISIBILITY_TOL)
-            uv, z = geometry.reproject(t(preds[i]), t(K[i]), t(K[j]), dst_from_src)
-            d_j = t(preds[j])
-            d_at = geometry.sample(d_j[:, None], uv)[:, 0]
-            ok_j = geometry.sample((d_j > 0).double()[:, None], uv)[:, 0] > 0.999
-            m = visible & (t(preds[i]) > 0) & geometry.in_image(uv, *d_j.shape[-2:]) & ok_j & (d_at > 0)
-            if m.any():
-                err = ((z - d_at).abs() / d_at)[m]
-                s_sum += float(err.sum())
-                s_cnt += int(m.sum())
-        per_gap[g] = s_sum / s_cnt if s_cnt else float("nan")
+        for start in range(0, max(len(preds) - g, 0), chunk):
+            i = torch.arange(start, min(start + chunk, len(preds) - g))
+            j = i + g
+            dst_from_src = geometry.relative_pose(Pt[i], Pt[j])
+            _, _, visible = geometry.rigid_flow(G[i], G[j], Kt[i], Kt[j], dst_from_src, VISIBILITY_TOL)
+            uv, z = geometry.reproject(D[i], Kt[i], Kt[j], dst_from_src)
+            d_at = geometry.sample(D[j][:, None], uv)[:, 0]
+            ok_j = geometry.sample((D[j] > 0).double()[:, None], uv)[:, 0] > 0.999
+            m = visible & (D[i] > 0) & geometry.in_image(uv, H, W) & ok_j & (d_at > 0)
+            err = ((z - d_at).abs() / d_at.clamp_min(1e-12))[m]
+            s_sum += float(err.sum())
+            s_cnt += int(m.sum())
+        if len(preds) > g:
+            per_gap[g] = s_sum / s_cnt if s_cnt else float("nan")
         total += s_sum
         count += s_cnt
     return {"mean": total / count if count else float("nan"), "per_gap": per_gap, "pixels": count}

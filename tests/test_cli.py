@@ -1,0 +1,50 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run_cvd(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "cvd.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def assert_clean_error(proc, code=2, words=""):
+    assert proc.returncode == code, proc.stderr
+    assert proc.stderr.startswith("cvd: error:"), proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "hint:" in proc.stderr
+    assert words in proc.stderr
+
+
+def test_synth_then_eval_round_trip(tmp_path):
+    out = tmp_path / "clip"
+    p = run_cvd("synth", out, "--scene", "street", "--frames", "6", "--size", "96x64", "--seed", "3", "--quiet")
+    assert p.returncode == 0, p.stderr
+    assert (out / "video.mp4").stat().st_size > 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "complete"
+    cams = json.loads((out / "cameras.json").read_text())
+    assert cams["width"] == 96 and cams["height"] == 64 and cams["units"] == "metric"
+    assert [f["source_index"] for f in cams["frames"]] == list(range(6))
+    p = run_cvd("eval", out, out, "--json", tmp_path / "m.json")
+    assert p.returncode == 0, p.stderr
+    assert "abs_rel" in p.stdout and "consistency" in p.stdout
+    metrics = json.loads((tmp_path / "m.json").read_text())
+    assert metrics["depth"]["sequence"]["abs_rel"] == pytest.approx(0, abs=1e-7)
+
+
+def test_bad_inputs_give_exit_2_without_traceback(tmp_path):
+    assert_clean_error(run_cvd("eval", tmp_path / "missing", tmp_path / "missing2"), words="not found")
+    (tmp_path / "empty").mkdir()
+    assert_clean_error(run_cvd("eval", tmp_path / "empty", tmp_path / "empty"), words="not a result folder")
+    bad = tmp_path / "bad"
+    (bad / "depth").mkdir(parents=True)
+    (bad / "cameras.json").write_text("{not json")
+    assert_clean_error(run_cvd("eval", bad, bad), words="cannot read")
+    assert_clean_error(run_cvd("synth", tmp_path / "x", "--size", "64"), words="WIDTHxHEIGHT")
+    assert_clean_error(run_cvd("synth", tmp_path / "x", "--frames", "1"), words="--frames")
+    assert_clean_error(run_cvd("synth", tmp_path / "x", "--scene", "moon"), words="invalid choice")
+    assert_clean_error(run_cvd("synth", bad), words="exists")
+    assert_clean_error(run_cvd("process", tmp_path / "clip.mp4"), words="not yet available")

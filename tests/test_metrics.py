@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+
+from cvd.metrics import evaluate, pose_metrics, umeyama
+from cvd.synth.camera import rotation
+from tests.conftest import copy_result
+
+
+def test_ground_truth_against_itself(room_clip):
+    m = evaluate(room_clip.root, room_clip.root)
+    assert m["frames"] == 20
+    assert m["depth"]["sequence"]["abs_rel"] == pytest.approx(0, abs=1e-7)
+    assert m["depth"]["sequence"]["delta1"] == 1.0
+    assert m["consistency"]["mean"] < 1e-3
+    assert m["consistency"]["pixels"] > 100_000
+    assert m["poses"]["registered_fraction"] == 1.0
+    assert m["poses"]["ate"] == pytest.approx(0, abs=1e-9)
+    assert m["poses"]["rotation_error_deg_median"] == pytest.approx(0, abs=1e-4)
+
+
+def test_global_scale_is_removed(room_clip, tmp_path):
+    pred = copy_result(room_clip, tmp_path / "scaled", depth_fn=lambda k, d: d * 3.7)
+    m = evaluate(pred.root, room_clip.root)
+    assert m["depth"]["scale"] == pytest.approx(1 / 3.7, rel=1e-6)
+    assert m["depth"]["sequence"]["abs_rel"] < 1e-6
+    assert m["consistency"]["mean"] < 1e-3
+
+
+def test_per_frame_scale_is_flicker(room_clip, tmp_path):
+    scales = np.random.default_rng(3).uniform(0.8, 1.2, 20)
+    pred = copy_result(room_clip, tmp_path / "flicker", depth_fn=lambda k, d: d * scales[k])
+    m = evaluate(pred.root, room_clip.root)
+    assert m["depth"]["per_frame"]["abs_rel"] < 1e-6
+    assert m["depth"]["sequence"]["abs_rel"] > 0.05
+    assert m["consistency"]["mean"] > 0.05
+
+
+def _random_sim3(rng):
+    return float(rng.uniform(0.2, 5)), rotation(rng.normal(size=3)), rng.normal(size=3)
+
+
+def test_umeyama_recovers_similarity(rng):
+    src = rng.normal(size=(30, 3))
+    s, R, t = _random_sim3(rng)
+    s2, R2, t2 = umeyama(src, s * src @ R.T + t)
+    assert s2 == pytest.approx(s, rel=1e-9)
+    np.testing.assert_allclose(R2, R, atol=1e-9)
+    np.testing.assert_allclose(t2, t, atol=1e-9)
+
+
+def test_pose_metrics_invariant_to_similarity_and_sensitive_to_noise(room_clip, rng):
+    gt = room_clip.read_cameras().poses()
+    s, R, t = _random_sim3(rng)
+    # world' = s R world + t  =>  cam_from_world' = [R_c R^T | s t_c - R_c R^T t]
+    moved = gt.copy()
+    for k in range(len(gt)):
+        Rc, tc = gt[k, :3, :3], gt[k, :3, 3]
+        moved[k, :3, :3] = Rc @ R.T
+        moved[k, :3, 3] = s * tc - Rc @ R.T @ t
+    m = pose_metrics(moved, gt)
+    assert m["ate_percent"] < 1e-6
+    assert m["rotation_error_deg_mean"] < 1e-4
+    noisy = gt.copy()
+    noisy[:, :3, 3] += rng.normal(0, 0.05, (len(gt), 3))
+    noisy[:, :3, :3] = np.stack([rotation(rng.normal(0, 0.01, 3)) @ r for r in gt[:, :3, :3]])
+    m = pose_metrics(noisy, gt)
+    assert m["ate_percent"] > 1.0
+    assert m["rotation_error_deg_mean"] > 0.3

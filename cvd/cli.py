@@ -50,6 +50,19 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _cmd_train_prior(args) -> int:
+    from .train_prior import TrainPriorConfig, train_prior
+
+    w, h = args.size
+    cfg = TrainPriorConfig(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                           width=w, height=h, val_every=args.val_every, seed=args.seed, threads=args.threads,
+                           device=args.device, init=args.weights, command="cvd " + " ".join(sys.argv[1:]))
+    final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
+    print(f"weights: {cfg.out / 'weights.safetensors'}  validation abs_rel {final['abs_rel']:.4f} "
+          f"delta1 {final['delta1']:.3f} (constant depth {final['constant_abs_rel']:.4f})")
+    return 0
+
+
 def _cmd_process(args) -> int:
     raise CvdError("'cvd process' is not yet available in this version",
                    hint="render a test clip with 'cvd synth' and compare results with 'cvd eval'")
@@ -87,6 +100,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("gt", type=Path, help="ground-truth result folder (e.g. written by cvd synth)")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics as JSON")
     p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("train-prior", help="train the PyD-Net depth prior",
+                       description="Train PyD-Net; checkpoints every 50 steps into --out, --resume continues.")
+    p.add_argument("--data", default="synthetic", choices=["synthetic"],
+                   help="training data: 'synthetic' streams random rendered scenes (default)")
+    p.add_argument("--out", type=Path, default=Path("runs/prior"), help="run folder (default: runs/prior)")
+    p.add_argument("--steps", type=int, default=4000, help="optimiser steps (default: 4000)")
+    p.add_argument("--batch-size", type=int, default=8, help="images per step (default: 8)")
+    p.add_argument("--lr", type=float, default=3e-4, help="peak Adam learning rate (default: 3e-4)")
+    p.add_argument("--size", type=_size, default=(320, 192), metavar="WxH",
+                   help="training resolution, multiples of 64 (default: 320x192)")
+    p.add_argument("--val-every", type=int, default=250, help="validate every N steps (default: 250)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the data stream and initialisation (default: 0)")
+    p.add_argument("--weights", type=Path, default=None, metavar="PATH", help="start from these weights")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="torch device (default: auto)")
+    p.add_argument("--threads", type=int, default=0, help="CPU threads for torch, 0 = all (default: 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train_prior)
 
     p = sub.add_parser("process", help="consistent depth for a video or image folder (not yet available)",
                        description="Run the full pipeline on a clip.")

@@ -103,7 +103,7 @@ class Renderer:
             macro = sample_mip(pyr, uu / _MACRO_SCALE + 101.0, vv / _MACRO_SCALE + 57.0, lod - np.log2(_MACRO_SCALE))
             albedo = albedo * (0.65 + 0.35 * macro.mean(axis=1, keepdims=True)) * obj.tint
             n_dot_l = n_world @ sc.light_dir
-            light = sc.ambient + sc.diffuse * (np.maximum(n_dot_l, 0.0) + 0.3 * np.maximum(-n_dot_l, 0.0))
+            light = sc.exposure * (sc.ambient + sc.diffuse * (np.maximum(n_dot_l, 0.0) + 0.3 * np.maximum(-n_dot_l, 0.0)))
             rgb[idx] = albedo * light[:, None]
         return View(
             rgb=np.clip(rgb, 0, 1).reshape(height, width, 3),

@@ -106,6 +106,7 @@ class Scene:
     light_dir: np.ndarray  # (3,) unit vector towards the light
     ambient: float = 0.35
     diffuse: float = 0.75
+    exposure: float = 1.7
     path: HandheldPath | None = None
 
 
@@ -142,7 +143,8 @@ class _Builder:
         azimuth, elevation = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30, 60))
         light = np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
         return Scene(kind, self.objects, self.textures, light,
-                     ambient=float(rng.uniform(0.35, 0.5)), diffuse=float(rng.uniform(0.6, 0.8)), path=path)
+                     ambient=float(rng.uniform(0.35, 0.5)), diffuse=float(rng.uniform(0.6, 0.8)),
+                     exposure=float(rng.uniform(1.5, 2.0)), path=path)
 
 
 def _room_box(b: _Builder, size, wall_kinds) -> None:

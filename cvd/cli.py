@@ -63,9 +63,38 @@ def _cmd_train_prior(args) -> int:
     return 0
 
 
+def _intrinsics(text: str) -> tuple[float, float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise argparse.ArgumentTypeError(f"expected fx,fy,cx,cy such as 500,500,320,180, got {text!r}")
+    return values
+
+
 def _cmd_process(args) -> int:
-    raise CvdError("'cvd process' is not yet available in this version",
-                   hint="render a test clip with 'cvd synth' and compare results with 'cvd eval'")
+    from .flow import FlowConfig
+    from .frames import FramesConfig
+    from .pairs import PairsConfig
+    from .pipeline import ProcessConfig, process
+    from .sfm import SfmConfig
+
+    config = ProcessConfig(
+        frames=FramesConfig(fps=args.fps, max_frames=args.max_frames, start=args.start, end=args.end,
+                            sfm_long_side=args.sfm_long_side, depth_long_side=args.depth_long_side),
+        sfm=SfmConfig(camera_model=args.camera_model, intrinsics=args.intrinsics, mapper=args.mapper,
+                      mask_dir=args.mask_dir),
+        pairs=PairsConfig(max_gap=args.max_gap),
+        flow=FlowConfig(method=args.flow_method, dis_preset=args.dis_preset),
+    )
+    result = process(args.input, args.out, config, stop_after=args.stop_after, overwrite=args.overwrite,
+                     resume=args.resume, progress=not args.quiet)
+    r = result.report
+    print(f"stopped after '{r['stopped_after']}' stage; results in {result.out}")
+    for stage, seconds in r["seconds"].items():
+        print(f"  {stage:8s} {seconds:8.1f} s  {r['stages'].get(stage, {})}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -120,9 +149,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train_prior)
 
-    p = sub.add_parser("process", help="consistent depth for a video or image folder (not yet available)",
-                       description="Run the full pipeline on a clip.")
-    p.add_argument("input", type=Path, help="video file or folder of images")
+    p = sub.add_parser("process", help="consistent depth for a video or image folder",
+                       description="Run the pipeline on a clip: frames -> sfm -> pairs -> flow (-> prior -> "
+                                   "finetune -> export, in a later version). Each stage is cached in OUT/work/ "
+                                   "and skipped on rerun when its inputs and config are unchanged.")
+    p.add_argument("input", type=Path, help="video file (mp4, mov, avi, mkv, webm) or folder of jpg/png images")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--stop-after", choices=["frames", "sfm", "pairs", "flow"], default=None,
+                   help="last stage to run (required until the later stages land)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
+    p.add_argument("--resume", action="store_true", help="reuse the cached stages of an existing --out")
+    g = p.add_argument_group("frames")
+    g.add_argument("--fps", type=float, default=None, help="resample the clip to this frame rate")
+    g.add_argument("--max-frames", type=int, default=None, help="keep at most N frames, uniformly spaced "
+                   "(default: all of a clip of up to 300 frames, else 300)")
+    g.add_argument("--start", type=float, default=None, help="first second of the clip to use")
+    g.add_argument("--end", type=float, default=None, help="last second of the clip to use")
+    g.add_argument("--sfm-long-side", type=int, default=1024, help="long side of SfM images, never upscaled (default: 1024)")
+    g.add_argument("--depth-long-side", type=int, default=384, help="long side of depth maps, a multiple of 64 (default: 384)")
+    g = p.add_argument_group("structure from motion")
+    g.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   choices=["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
+                   help="COLMAP camera model of the one shared camera (default: SIMPLE_RADIAL)")
+    g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
+                   help="known pinhole intrinsics in input-frame pixels; kept fixed")
+    g.add_argument("--mapper", choices=["incremental", "global"], default="incremental",
+                   help="COLMAP mapper; the other one is tried when too few frames register (default: incremental)")
+    g.add_argument("--mask-dir", type=Path, default=None,
+                   help="masks named like the frames (black = ignore, e.g. moving people)")
+    g = p.add_argument_group("pairs and flow")
+    g.add_argument("--max-gap", type=int, default=None, help="largest frame gap of a pair (default: clip length)")
+    g.add_argument("--flow-method", choices=["dis", "deepflow", "farneback"], default="dis",
+                   help="optical flow (default: dis)")
+    g.add_argument("--dis-preset", choices=["ultrafast", "fast", "medium"], default="medium",
+                   help="DIS preset (default: medium)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_process)
     return parser
 

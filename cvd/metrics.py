@@ -8,6 +8,7 @@ figure because it hides flicker.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -242,3 +243,53 @@ def format_table(metrics: dict) -> str:
         lines.append(f"rotation error (deg)    mean {p['rotation_error_deg_mean']:.3f}  median {p['rotation_error_deg_median']:.3f}")
         lines.append(f"ATE                     {p['ate']:.4g}  ({p['ate_percent']:.3f} % of extent)")
     return "\n".join(lines)
+
+
+def flow_metrics(flow_dir, pred_dir, gt_dir, moving_masks: bool = False) -> dict:
+    """Flow accuracy against the flow implied by ground-truth depth and poses.
+
+    For every stored pair and direction: end-point error on the pixels the
+    validity mask keeps, and the fraction of non-occluded pixels it keeps.
+    With ``moving_masks``, also the fraction of moving-object pixels (from the
+    ground truth's ``masks/``) that the validity mask removes. Grouped by gap.
+    """
+    from .flow import FlowStore
+
+    store = FlowStore(Path(flow_dir))
+    pc = ResultFolder(pred_dir).read_cameras()
+    gt = ResultFolder(gt_dir)
+    by_index = {f.source_index: f for f in gt.read_cameras().frames}
+    W, H = pc.width, pc.height
+    stats: dict[int, dict] = {}
+    for i, j in store.pairs:
+        pf = store.load(i, j)
+        for a, b, flow, mask in ((i, j, pf.flow_ij, pf.mask_ij), (j, i, pf.flow_ji, pf.mask_ji)):
+            ga, gb = by_index[pc.frames[a].source_index], by_index[pc.frames[b].source_index]
+            da, Ka = _gt_on_grid(gt.read_depth(ga.name), ga.K, W, H)
+            db, Kb = _gt_on_grid(gt.read_depth(gb.name), gb.K, W, H)
+            t = lambda x: torch.from_numpy(np.asarray(x, np.float64))[None]
+            gflow, _, vis = geometry.rigid_flow(t(da), t(db), t(Ka), t(Kb),
+                                                geometry.relative_pose(t(ga.cam_from_world), t(gb.cam_from_world)))
+            gflow, vis = gflow[0].numpy(), vis[0].numpy()
+            s = stats.setdefault(j - i if a < b else j - i, {"epe": [], "visible": 0, "kept_visible": 0,
+                                                             "moving": 0, "moving_removed": 0})
+            if moving_masks:
+                m = cv2.imread(str(gt.root / "masks" / f"{ga.name}.png"), cv2.IMREAD_GRAYSCALE)
+                moving = cv2.resize(m, (W, H), interpolation=cv2.INTER_NEAREST) < 128
+                s["moving"] += int(moving.sum())
+                s["moving_removed"] += int((moving & ~mask).sum())
+                vis = vis & ~moving
+            keep = mask & vis
+            s["epe"].append(np.linalg.norm(flow - gflow, axis=-1)[keep])
+            s["visible"] += int(vis.sum())
+            s["kept_visible"] += int(keep.sum())
+    out = {}
+    for gap, s in sorted(stats.items()):
+        e = np.concatenate(s["epe"]) if s["epe"] else np.zeros(0)
+        out[gap] = {
+            "median_epe": float(np.median(e)) if e.size else float("nan"),
+            "under_3px": float((e < 3).mean()) if e.size else float("nan"),
+            "keep_rate": s["kept_visible"] / max(s["visible"], 1),
+            "moving_removed": s["moving_removed"] / s["moving"] if s["moving"] else None,
+        }
+    return out

@@ -144,7 +144,7 @@ class _Builder:
         light = np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
         return Scene(kind, self.objects, self.textures, light,
                      ambient=float(rng.uniform(0.35, 0.5)), diffuse=float(rng.uniform(0.6, 0.8)),
-                     exposure=float(rng.uniform(1.5, 2.0)), path=path)
+                     exposure=float(rng.uniform(1.8, 2.4)), path=path)
 
 
 def _room_box(b: _Builder, size, wall_kinds) -> None:
@@ -259,7 +259,9 @@ _BUILDERS = {"room": build_room, "orbit": build_orbit, "street": build_street}
 
 
 def _add_moving_objects(b: _Builder, path: HandheldPath, count: int, street: bool) -> None:
-    """Rigid objects crossing the middle of the view, each with its own motion."""
+    """Rigid objects crossing the middle of the view, each with its own motion
+    (in a random direction with a vertical part, so that it leaves the epipolar lines
+    of a sideways-moving camera)."""
     rng = b.rng
     T = path.cam_from_world(0.5)
     centre, forward, right = path.centre(0.5), T[2, :3], T[0, :3]
@@ -269,9 +271,12 @@ def _add_moving_objects(b: _Builder, path: HandheldPath, count: int, street: boo
         size = rng.uniform(1.0, 2.0) if street else rng.uniform(0.25, 0.5)
         p[2] = max(p[2] + rng.uniform(-0.3, 0.3), size / 2 + 0.05)
         shape = box((size,) * 3) if rng.random() < 0.6 else sphere(size / 2)
-        move = (right * rng.choice([-1, 1]) * rng.uniform(0.25, 0.5) * dist * 0.6
-                + forward * rng.uniform(-0.1, 0.1) * dist)
-        motion = Motion(start=pose(p - move / 2), displacement=move, spin=float(rng.uniform(-1.5, 1.5)))
+        direction = rng.normal(size=3)
+        direction[2] = np.sign(direction[2] or 1.0) * max(abs(direction[2]), 0.6 * np.linalg.norm(direction[:2]))
+        move = direction / np.linalg.norm(direction) * rng.uniform(0.25, 0.5) * dist * 0.6
+        start = p - move / 2
+        start[2] += max(0.0, size / 2 + 0.05 - min(start[2], start[2] + move[2]))  # stay above the floor
+        motion = Motion(start=pose(start), displacement=move, spin=float(rng.uniform(-1.5, 1.5)))
         b.add(shape, motion=motion, kind="noise")
 
 

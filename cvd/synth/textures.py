@@ -17,12 +17,12 @@ def _value_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
     return up[2 * cell : 2 * cell + size, 2 * cell : 2 * cell + size]
 
 
-def _fractal_noise(rng: np.random.Generator, size: int, octaves: int = 6) -> np.ndarray:
+def _fractal_noise(rng: np.random.Generator, size: int, octaves: int = 6, persistence: float = 0.6) -> np.ndarray:
     out = np.zeros((size, size), np.float32)
     total = 0.0
     for o in range(octaves):
         cells = min(4 * 2**o, size // 2)
-        amp = 0.6**o
+        amp = persistence**o
         out += amp * _value_noise(rng, size, cells)
         total += amp
     out /= total
@@ -70,7 +70,27 @@ def make_texture(kind: str, rng: np.random.Generator, size: int = 512) -> np.nda
         img = np.broadcast_to(c[0], (size, size, 3)) * (0.97 + 0.03 * _fractal_noise(rng, size, 3)[..., None])
     else:
         raise ValueError(f"unknown texture kind {kind!r}; choose from {KINDS}")
+    if kind != "plain":  # detail at every scale, so that features and flow have something to lock on
+        img = _add_blobs(rng, np.ascontiguousarray(img, np.float32))
+        detail = _fractal_noise(rng, size, octaves=6, persistence=0.6)
+        img = img * (0.7 + 0.3 * detail[..., None])
     return np.clip(img, 0, 1).astype(np.float32)
+
+
+def _add_blobs(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
+    """Paint random discs and squares (2-40 texels) in contrasting colours."""
+    size = img.shape[0]
+    count = int(rng.uniform(0.5, 1.5) * size * size / 600)
+    colours = _palette(rng, 8)
+    for _ in range(count):
+        r = int(np.exp(rng.uniform(np.log(1.5), np.log(20))))
+        x, y = (int(v) for v in rng.integers(0, size, 2))
+        c = tuple(float(v) for v in colours[rng.integers(8)] * rng.uniform(0.5, 1.0))
+        if rng.random() < 0.7:
+            cv2.circle(img, (x, y), r, c, -1, lineType=cv2.LINE_AA)
+        else:
+            cv2.rectangle(img, (x - r, y - r), (x + r, y + r), c, -1, lineType=cv2.LINE_AA)
+    return img
 
 
 def mip_pyramid(texture: np.ndarray, min_size: int = 4) -> list[np.ndarray]:

@@ -1,0 +1,197 @@
+"""Stage 4: dense optical flow for every pair, both ways, with validity masks.
+
+Flow is computed at depth resolution on the undistorted frames. A flow vector
+is kept when it (1) lands inside the image, (2) passes the forward-backward
+check |f_ij(x) + f_ji(x + f_ij(x))| < fb_abs_px + fb_rel * |f_ij(x)|, (3) lies
+within ``epipolar_px`` of its epipolar line under the SfM poses (drops moving
+objects and mismatches whose motion leaves the line), and (4) is not in a
+user mask. Stored as ``work/flow/IIIIII_JJJJJJ.npz`` (float16 flow, bit-packed
+masks), loaded lazily per pair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .cache import StageDir, fingerprint
+from .errors import CvdError
+from .result import read_json, write_json_atomic
+from .sfm import Reconstruction
+
+METHODS = ("dis", "deepflow", "farneback")
+DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+               "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+@dataclass
+class FlowConfig:
+    """method: "dis" (default), "deepflow" (cv2.optflow, slower, better at large
+    motion) or "farneback"; dis_preset: ultrafast | fast | medium; thresholds
+    in pixels at depth resolution; use_masks: also drop pixels that the user's
+    masks (``--mask-dir``) mark as moving."""
+
+    method: str = "dis"
+    dis_preset: str = "medium"
+    fb_abs_px: float = 1.0
+    fb_rel: float = 0.05
+    epipolar_px: float = 2.0
+    use_masks: bool = True
+
+
+@dataclass
+class PairFlow:
+    """Flow of one pair: (H, W, 2) float32 fields and (H, W) bool masks."""
+
+    i: int
+    j: int
+    flow_ij: np.ndarray
+    mask_ij: np.ndarray
+    flow_ji: np.ndarray
+    mask_ji: np.ndarray
+
+
+def _estimator(cfg: FlowConfig):
+    if cfg.method == "dis":
+        dis = cv2.DISOpticalFlow_create(DIS_PRESETS[cfg.dis_preset])
+        return lambda a, b: dis.calc(a, b, None)
+    if cfg.method == "deepflow":
+        deep = cv2.optflow.createOptFlow_DeepFlow()
+        return lambda a, b: deep.calc(a, b, None)
+    return lambda a, b: cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 5, 15, 5, 7, 1.5, 0)
+
+
+def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+
+
+def forward_backward_mask(f_ij: np.ndarray, f_ji: np.ndarray, abs_px: float, rel: float) -> np.ndarray:
+    """(H, W) mask of vectors that land inside the image and agree with the reverse flow."""
+    h, w = f_ij.shape[:2]
+    gx, gy = _grid(h, w)
+    x, y = gx + f_ij[..., 0], gy + f_ij[..., 1]
+    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    back = cv2.remap(f_ji, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    err = np.linalg.norm(f_ij + back, axis=-1)
+    return inside & (err < abs_px + rel * np.linalg.norm(f_ij, axis=-1))
+
+
+def epipolar_distance(f_ij: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, j_from_i: np.ndarray) -> np.ndarray | None:
+    """(H, W) distance in pixels of x + f_ij(x) from the epipolar line of x in
+    image j, or None when the baseline is too short for the check to mean anything."""
+    R, t = j_from_i[:3, :3], j_from_i[:3, 3]
+    if np.linalg.norm(t) < 1e-3:  # poses are in units of the median scene depth
+        return None
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K_j).T @ tx @ R @ np.linalg.inv(K_i)
+    h, w = f_ij.shape[:2]
+    gx, gy = _grid(h, w)
+    x = np.stack([gx, gy, np.ones_like(gx)], -1).reshape(-1, 3).astype(np.float64)
+    xp = x.copy()
+    xp[:, :2] += f_ij.reshape(-1, 2)
+    lines = x @ F.T
+    d = np.abs((lines * xp).sum(1)) / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12)
+    return d.reshape(h, w).astype(np.float32)
+
+
+def _pair_path(root: Path, i: int, j: int) -> Path:
+    return root / f"{i:06d}_{j:06d}.npz"
+
+
+class FlowStore:
+    """Lazy access to the stored flow of every pair."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        index = read_json(self.root / "index.json", "flow index")
+        self.pairs = [tuple(p) for p in index["pairs"]]
+        self.valid_fraction = {tuple(p): tuple(v) for p, v in zip(index["pairs"], index["valid_fraction"])}
+
+    def load(self, i: int, j: int) -> PairFlow:
+        z = np.load(_pair_path(self.root, i, j))
+        h, w = z["flow_ij"].shape[:2]
+        unpack = lambda m: np.unpackbits(m)[: h * w].reshape(h, w).astype(bool)
+        return PairFlow(i, j, z["flow_ij"].astype(np.float32), unpack(z["mask_ij"]),
+                        z["flow_ji"].astype(np.float32), unpack(z["mask_ji"]))
+
+
+def _user_masks(rec: Reconstruction, size: tuple[int, int]) -> list[np.ndarray | None]:
+    """Per-frame static-scene masks from the SfM stage (True = usable), at depth resolution."""
+    out = []
+    for f in rec.cameras.frames:
+        p = rec.root / "masks" / f"{f.name}.jpg.png"
+        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) if p.is_file() else None
+        out.append(None if m is None else cv2.resize(m, size, interpolation=cv2.INTER_NEAREST) > 127)
+    return out
+
+
+def _validate(cfg: FlowConfig) -> None:
+    if cfg.method not in METHODS:
+        raise CvdError(f"unknown flow method {cfg.method!r}", hint=f"choose one of {', '.join(METHODS)}")
+    if cfg.dis_preset not in DIS_PRESETS:
+        raise CvdError(f"unknown DIS preset {cfg.dis_preset!r}", hint=f"choose one of {', '.join(DIS_PRESETS)}")
+
+
+def pair_masks(flow_ij, flow_ji, cam_i, cam_j, cfg: FlowConfig, user_i=None, user_j=None):
+    """Validity masks of both directions of one pair."""
+    masks = []
+    for f_ab, f_ba, ca, cb, ua, ub in ((flow_ij, flow_ji, cam_i, cam_j, user_i, user_j),
+                                       (flow_ji, flow_ij, cam_j, cam_i, user_j, user_i)):
+        m = forward_backward_mask(f_ab, f_ba, cfg.fb_abs_px, cfg.fb_rel)
+        d = epipolar_distance(f_ab, ca.K, cb.K, cb.cam_from_world @ np.linalg.inv(ca.cam_from_world))
+        if d is not None:
+            m &= d < cfg.epipolar_px
+        if ua is not None:
+            m &= ua
+        if ub is not None:
+            h, w = m.shape
+            gx, gy = _grid(h, w)
+            landed = cv2.remap(ub.astype(np.uint8), gx + f_ab[..., 0], gy + f_ab[..., 1], cv2.INTER_NEAREST,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            m &= landed > 0
+        masks.append(m)
+    return masks
+
+
+def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: FlowConfig, upstream_key: str,
+        progress: bool = True) -> tuple[FlowStore, str]:
+    """Run (or reuse) the flow stage."""
+    _validate(cfg)
+    stage = StageDir(work, "flow")
+    key = fingerprint("flow", cfg, upstream_key)
+    if stage.is_done(key):
+        return FlowStore(stage.path), key
+    root = stage.begin()
+    frames = rec.cameras.frames
+    size = (rec.cameras.width, rec.cameras.height)
+    estimate = _estimator(cfg)
+    user = _user_masks(rec, size) if cfg.use_masks else [None] * len(frames)
+    grey_cache: dict[int, np.ndarray] = {}
+
+    def grey(k: int) -> np.ndarray:
+        if k not in grey_cache:
+            if len(grey_cache) > 64:
+                grey_cache.pop(next(iter(grey_cache)))
+            img = cv2.imread(str(rec.image_path(frames[k].name)), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise CvdError(f"cannot read {rec.image_path(frames[k].name)}", hint="rerun the sfm stage")
+            grey_cache[k] = img
+        return grey_cache[k]
+
+    fractions = []
+    for i, j in tqdm(pairs, desc="flow", unit="pair", disable=not progress):
+        f_ij = estimate(grey(i), grey(j))
+        f_ji = estimate(grey(j), grey(i))
+        m_ij, m_ji = pair_masks(f_ij, f_ji, frames[i], frames[j], cfg, user[i], user[j])
+        np.savez(_pair_path(root, i, j), flow_ij=f_ij.astype(np.float16), flow_ji=f_ji.astype(np.float16),
+                 mask_ij=np.packbits(m_ij), mask_ji=np.packbits(m_ji))
+        fractions.append((float(m_ij.mean()), float(m_ji.mean())))
+    write_json_atomic(root / "index.json", {"pairs": pairs, "valid_fraction": fractions})
+    mean_valid = float(np.mean(fractions)) if fractions else 0.0
+    stage.finish(key, {"pairs": len(pairs), "mean_valid_fraction": mean_valid,
+                       "bytes": int(sum(p.stat().st_size for p in root.glob("*.npz")))})
+    return FlowStore(root), key

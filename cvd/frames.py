@@ -1,0 +1,245 @@
+"""Stage 1: decode a video or read an image folder, pick frames, write two resolutions.
+
+Writes ``work/frames/``: ``sfm/NAME.jpg`` (long side <= ``sfm_long_side``, never
+upscaled), ``depth/NAME.png`` (long side ``depth_long_side``, aspect kept) and
+``frames.json`` (source index and timestamp of every kept frame). Frames are
+streamed to disk one at a time, never all held in memory.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .cache import StageDir, fingerprint
+from .errors import CvdError
+from .result import frame_name, read_json, write_json_atomic
+
+VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
+MIN_FRAMES = 2
+
+
+@dataclass
+class FramesConfig:
+    """Frame selection and resolutions.
+
+    fps: resample to this rate by timestamp; max_frames: keep at most this many,
+    uniformly; start/end: seconds. With none of fps/max_frames, clips of up to
+    ``long_clip_frames`` frames keep every frame and longer ones are sampled
+    uniformly to that many. ``folder_fps`` gives image folders their timestamps.
+    A frame is dropped as a repeat of the last kept one (a paused clip) when
+    fewer than ``duplicate_fraction`` of its pixels at depth resolution differ
+    from it by more than 4 grey levels (consecutive frames of slow, smooth
+    motion change about 1 %, re-encoded repeats under 0.05 %).
+    """
+
+    fps: float | None = None
+    max_frames: int | None = None
+    start: float | None = None
+    end: float | None = None
+    sfm_long_side: int = 1024
+    depth_long_side: int = 384
+    long_clip_frames: int = 300
+    folder_fps: float = 30.0
+    duplicate_fraction: float = 0.002
+
+
+@dataclass
+class FrameInfo:
+    name: str
+    source_index: int
+    timestamp: float
+
+
+@dataclass
+class Frames:
+    """What the frames stage wrote."""
+
+    root: Path
+    frames: list[FrameInfo]
+    input_size: tuple[int, int]  # (W, H) after rotation
+    sfm_size: tuple[int, int]
+    depth_size: tuple[int, int]
+    source_names: list[str]  # input file stem (folders) or zero-padded source index (videos)
+
+    def sfm_path(self, name: str) -> Path:
+        return self.root / "sfm" / f"{name}.jpg"
+
+    def depth_path(self, name: str) -> Path:
+        return self.root / "depth" / f"{name}.png"
+
+    @classmethod
+    def load(cls, root: Path) -> "Frames":
+        d = read_json(root / "frames.json", "frames index")
+        return cls(root, [FrameInfo(**f) for f in d["frames"]], tuple(d["input_size"]), tuple(d["sfm_size"]),
+                   tuple(d["depth_size"]), d["source_names"])
+
+
+def natural_key(name: str):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def depth_size(width: int, height: int, long_side: int) -> tuple[int, int]:
+    """Depth resolution: long side a multiple of 64 (at most ``long_side``, never
+    above the input's), short side keeping the aspect ratio."""
+    long_in = max(width, height)
+    target = max(64, min(long_side, long_in // 64 * 64))
+    scale = target / long_in
+    return (target, max(8, round(height * scale))) if width >= height else (max(8, round(width * scale)), target)
+
+
+def sfm_size(width: int, height: int, long_side: int) -> tuple[int, int]:
+    scale = min(1.0, long_side / max(width, height))
+    return round(width * scale), round(height * scale)
+
+
+class _Source:
+    """Frames of a video file or an image folder, in order, with timestamps."""
+
+    def __init__(self, path: Path, folder_fps: float):
+        self.path = path
+        if path.is_dir():
+            files = [p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()]
+            if not files:
+                raise CvdError(f"no .jpg or .png images in folder {path}", hint="pass a video file or a folder of images")
+            self.files = sorted(files, key=lambda p: natural_key(p.name))
+            self.count, self.fps = len(self.files), folder_fps
+        elif path.is_file():
+            if path.suffix.lower() not in VIDEO_SUFFIXES:
+                raise CvdError(f"unsupported input {path.name}",
+                               hint=f"pass a video ({', '.join(sorted(VIDEO_SUFFIXES))}) or a folder of images")
+            self.files = None
+            cap = cv2.VideoCapture(str(path))
+            ok = cap.isOpened() and cap.grab()
+            self.count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            fps = cap.get(cv2.CAP_PROP_FPS)
+            cap.release()
+            if not ok:
+                raise CvdError(f"cannot decode video {path}", hint="the file is corrupt or uses a codec OpenCV cannot read")
+            self.fps = fps if fps and fps > 0 else 30.0
+            if self.count <= 0:  # container without a frame count: count by grabbing
+                cap = cv2.VideoCapture(str(path))
+                self.count = 0
+                while cap.grab():
+                    self.count += 1
+                cap.release()
+        else:
+            raise CvdError(f"input not found: {path}", hint="pass a video file or a folder of images")
+
+    def source_name(self, index: int) -> str:
+        return self.files[index].stem if self.files is not None else f"{index:06d}"
+
+    def read(self, indices: list[int]):
+        """Yield (index, BGR image) for the given increasing indices."""
+        wanted = set(indices)
+        if self.files is not None:
+            for i in indices:
+                img = cv2.imread(str(self.files[i]), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise CvdError(f"cannot read image {self.files[i]}", hint="remove or replace the corrupt file")
+                yield i, img
+            return
+        cap = cv2.VideoCapture(str(self.path))  # honours the rotation flag of phone videos
+        last = max(indices) if indices else -1
+        try:
+            for i in range(last + 1):
+                if not cap.grab():
+                    break
+                if i in wanted:
+                    ok, img = cap.retrieve()
+                    if ok:
+                        yield i, img
+        finally:
+            cap.release()
+
+
+def select_indices(count: int, fps: float, cfg: FramesConfig) -> list[int]:
+    """Indices of the frames to keep, before duplicate removal."""
+    t = np.arange(count) / fps
+    keep = np.ones(count, bool)
+    if cfg.start is not None:
+        keep &= t >= cfg.start - 1e-9
+    if cfg.end is not None:
+        keep &= t <= cfg.end + 1e-9
+    idx = np.nonzero(keep)[0]
+    if cfg.fps:
+        chosen, next_t = [], -np.inf
+        for i in idx:
+            if t[i] >= next_t - 1e-6:
+                chosen.append(i)
+                next_t = (t[i] if next_t == -np.inf else next_t) + 1.0 / cfg.fps
+        idx = np.array(chosen, int)
+    limit = cfg.max_frames if cfg.max_frames else (None if cfg.fps else cfg.long_clip_frames)
+    if limit and len(idx) > limit:
+        idx = idx[np.unique(np.round(np.linspace(0, len(idx) - 1, limit)).astype(int))]
+    return [int(i) for i in idx]
+
+
+def _validate(cfg: FramesConfig) -> None:
+    if cfg.fps is not None and cfg.fps <= 0:
+        raise CvdError(f"--fps must be positive, got {cfg.fps}")
+    if cfg.max_frames is not None and cfg.max_frames < MIN_FRAMES:
+        raise CvdError(f"--max-frames must be at least {MIN_FRAMES}, got {cfg.max_frames}")
+    if cfg.start is not None and cfg.end is not None and cfg.end <= cfg.start:
+        raise CvdError(f"--end ({cfg.end}) must be after --start ({cfg.start})")
+
+
+def input_fingerprint(path: Path) -> str:
+    """Identity of the input for caching: path, size and modification time of its files."""
+    path = Path(path).resolve()
+    files = sorted(p for p in path.iterdir() if p.is_file()) if path.is_dir() else [path]
+    return fingerprint(str(path), [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files])
+
+
+def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) -> tuple[Frames, str]:
+    """Run (or reuse) the frames stage; returns the frames and the stage key."""
+    _validate(cfg)
+    input_path = Path(input_path)
+    source = _Source(input_path, cfg.folder_fps)
+    stage = StageDir(work, "frames")
+    key = fingerprint("frames", cfg, input_fingerprint(input_path))
+    if stage.is_done(key):
+        return Frames.load(stage.path), key
+    root = stage.begin()
+    (root / "sfm").mkdir()
+    (root / "depth").mkdir()
+    indices = select_indices(source.count, source.fps, cfg)
+    kept: list[FrameInfo] = []
+    names: list[str] = []
+    sizes = None
+    prev_small = None
+    for i, img in tqdm(source.read(indices), total=len(indices), desc="frames", unit="frame", disable=not progress):
+        h, w = img.shape[:2]
+        if sizes is None:
+            sizes = (w, h), sfm_size(w, h, cfg.sfm_long_side), depth_size(w, h, cfg.depth_long_side)
+        elif (w, h) != sizes[0]:
+            raise CvdError(f"frame {source.source_name(i)} is {w}x{h}, earlier frames are {sizes[0][0]}x{sizes[0][1]}",
+                           hint="all frames of a clip must have the same size")
+        small = cv2.resize(img, sizes[2], interpolation=cv2.INTER_AREA)
+        grey = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY).astype(np.int16)
+        if prev_small is not None and (np.abs(grey - prev_small) > 4).mean() < cfg.duplicate_fraction:
+            continue
+        prev_small = grey
+        name = frame_name(len(kept))
+        cv2.imwrite(str(root / "sfm" / f"{name}.jpg"), cv2.resize(img, sizes[1], interpolation=cv2.INTER_AREA),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95])
+        cv2.imwrite(str(root / "depth" / f"{name}.png"), small)
+        kept.append(FrameInfo(name, i, round(i / source.fps, 6)))
+        names.append(source.source_name(i))
+    if len(kept) < MIN_FRAMES:
+        raise CvdError(f"only {len(kept)} usable frame(s) in {input_path}",
+                       hint="the clip is too short or its frames are identical")
+    frames = Frames(root, kept, sizes[0], sizes[1], sizes[2], names)
+    write_json_atomic(root / "frames.json", {
+        "frames": [f.__dict__ for f in kept], "input_size": sizes[0], "sfm_size": sizes[1],
+        "depth_size": sizes[2], "source_names": names, "source_fps": source.fps, "source_frames": source.count,
+    })
+    stage.finish(key, {"frames": len(kept), "selected": len(indices), "duplicates_dropped": len(indices) - len(kept),
+                       "input_size": sizes[0], "sfm_size": sizes[1], "depth_size": sizes[2]})
+    return frames, key

@@ -1,0 +1,73 @@
+"""Stage 3: hierarchical frame pairs (Consistent Video Depth).
+
+At gap 2^l a pair starts every max(1, 2^(l-1)) frames, so there are about
+three pairs per frame instead of a quadratic number. A pair of registered
+frames is kept only if enough sparse points are seen in both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .cache import StageDir, fingerprint
+from .result import read_json, write_json_atomic
+from .sfm import Reconstruction
+
+
+@dataclass
+class PairsConfig:
+    """max_gap: largest frame gap (None: up to the clip length); min_overlap:
+    shared sparse points over the smaller frame's count, below which a pair of
+    registered frames is dropped."""
+
+    max_gap: int | None = None
+    min_overlap: float = 0.2
+
+
+def hierarchical_pairs(n: int, max_gap: int | None = None) -> list[tuple[int, int]]:
+    """All (i, j) pairs of the hierarchy for ``n`` frames, i < j."""
+    pairs, level = [], 0
+    while 2**level < n and (max_gap is None or 2**level <= max_gap):
+        gap, step = 2**level, max(1, 2 ** (level - 1))
+        pairs += [(i, i + gap) for i in range(0, n - gap, step)]
+        level += 1
+    return pairs
+
+
+def overlap_ratio(points_i: np.ndarray, points_j: np.ndarray) -> float:
+    """Shared point ids over the smaller set's size (0 when either is empty)."""
+    if len(points_i) == 0 or len(points_j) == 0:
+        return 0.0
+    return len(np.intersect1d(points_i, points_j)) / min(len(np.unique(points_i)), len(np.unique(points_j)))
+
+
+def run(rec: Reconstruction, work: Path, cfg: PairsConfig, upstream_key: str) -> tuple[list[tuple[int, int]], str]:
+    """Run (or reuse) the pairs stage; returns the kept pairs (indices into rec.cameras.frames)."""
+    stage = StageDir(work, "pairs")
+    key = fingerprint("pairs", cfg, upstream_key)
+    if stage.is_done(key):
+        return [tuple(p) for p in read_json(stage.path / "pairs.json", "pairs")["pairs"]], key
+    stage.begin()
+    frames = rec.cameras.frames
+    seen = [rec.points_seen_by(k) for k in range(len(frames))]
+    candidates = hierarchical_pairs(len(frames), cfg.max_gap)
+    kept, ratios = [], []
+    for i, j in candidates:
+        if frames[i].registered and frames[j].registered:
+            r = overlap_ratio(seen[i], seen[j])
+            if r < cfg.min_overlap:
+                continue
+        else:  # interpolated poses: only the nearest neighbours constrain them
+            if j - i > 1:
+                continue
+            r = float("nan")
+        kept.append((i, j))
+        ratios.append(r)
+    write_json_atomic(stage.path / "pairs.json", {"pairs": kept, "overlap": ratios})
+    gaps = sorted({j - i for i, j in kept})
+    stage.finish(key, {"candidates": len(candidates), "pairs": len(kept), "per_frame": len(kept) / max(len(frames), 1),
+                       "gaps": gaps})
+    return kept, key

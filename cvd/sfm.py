@@ -1,0 +1,363 @@
+"""Stage 2: structure from motion with COLMAP (pycolmap).
+
+SIFT features with one shared camera, sequential matching (with quadratic
+overlap for long-range links; COLMAP's loop detection needs a vocabulary tree
+that cannot be downloaded here), incremental mapping with a fallback to global
+mapping, then undistortion to a pinhole camera at depth resolution.
+
+The reconstruction is scaled so that the median depth of the sparse points over
+all frames is 1; the prior's network units follow the same convention (median
+depth of an image about 1), so fine-tuning starts near the solution.
+
+Writes ``work/sfm/``: ``cameras.json`` (result format, units "sfm"),
+``images/NAME.png`` (undistorted frames at depth resolution),
+``points.npz`` (``xyz`` (P, 3); observations ``obs_frame``, ``obs_point`` (M,)).
+"""
+
+from __future__ import annotations
+
+import cv2  # noqa: F401  -- must be imported before pycolmap: the other order crashes OpenCV's PNG writer
+
+import pycolmap  # isort: skip
+
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .cache import StageDir, fingerprint
+from .errors import EXIT_RECONSTRUCTION, CvdError
+from .frames import Frames
+from .result import Cameras, FrameCamera, read_json, write_json_atomic
+
+MAPPERS = ("incremental", "global")
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+
+
+@dataclass
+class SfmConfig:
+    """camera_model: COLMAP model of the one shared camera; intrinsics: known
+    ``fx, fy, cx, cy`` in input-frame pixels (then kept fixed); mapper:
+    "incremental" or "global"; fallback_global: retry with the global mapper when
+    fewer than ``fallback_below`` of the frames register; overlap: sequential
+    matching window; mask_dir: black = ignore (moving objects); min_registered:
+    fraction below which the stage fails with exit code 3; max_homography_inliers:
+    median fraction of a pair's verified matches that one homography explains,
+    at or above which the clip counts as rotation-only (exit code 3); measured
+    0.99 for a pan from one spot, 0.91 for a 24-frame room clip, 0.59 for the
+    real fox capture; max_interpolated_run:
+    longest run of interior unregistered frames given interpolated poses."""
+
+    camera_model: str = "SIMPLE_RADIAL"
+    intrinsics: tuple[float, float, float, float] | None = None
+    mapper: str = "incremental"
+    fallback_global: bool = True
+    fallback_below: float = 0.9
+    overlap: int = 10
+    max_features: int = 4096
+    mask_dir: Path | None = None
+    min_registered: float = 0.5
+    max_homography_inliers: float = 0.97
+    max_interpolated_run: int = 5
+    threads: int = -1
+
+
+@dataclass
+class Reconstruction:
+    """What the SfM stage wrote."""
+
+    root: Path
+    cameras: Cameras
+    xyz: np.ndarray  # (P, 3)
+    obs_frame: np.ndarray  # (M,) index into cameras.frames
+    obs_point: np.ndarray  # (M,) index into xyz
+    summary: dict
+
+    def image_path(self, name: str) -> Path:
+        return self.root / "images" / f"{name}.png"
+
+    def points_seen_by(self, frame_index: int) -> np.ndarray:
+        return self.obs_point[self.obs_frame == frame_index]
+
+    @classmethod
+    def load(cls, root: Path) -> "Reconstruction":
+        cams = Cameras.from_json(read_json(root / "cameras.json", "SfM cameras"))
+        z = np.load(root / "points.npz")
+        return cls(root, cams, z["xyz"], z["obs_frame"], z["obs_point"], read_json(root / "stage.json", "stage")["summary"])
+
+
+def _validate(cfg: SfmConfig) -> None:
+    if cfg.mapper not in MAPPERS:
+        raise CvdError(f"unknown mapper {cfg.mapper!r}", hint=f"choose one of {', '.join(MAPPERS)}")
+    if cfg.camera_model not in CAMERA_MODELS:
+        raise CvdError(f"unsupported camera model {cfg.camera_model!r}", hint=f"choose one of {', '.join(CAMERA_MODELS)}")
+    if cfg.mask_dir is not None and not Path(cfg.mask_dir).is_dir():
+        raise CvdError(f"mask folder not found: {cfg.mask_dir}", hint="pass a folder of masks named like the frames")
+
+
+def _write_masks(frames: Frames, mask_dir: Path, out: Path) -> int:
+    """Masks for COLMAP (``<image name>.png``, 0 = ignore) at SfM resolution."""
+    out.mkdir(parents=True, exist_ok=True)
+    found = 0
+    for f, src in zip(frames.frames, frames.source_names):
+        path = next((p for p in (mask_dir / f"{src}.png", mask_dir / f"{src}.jpg", mask_dir / f"{f.name}.png") if p.is_file()), None)
+        if path is None:
+            continue
+        m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise CvdError(f"cannot read mask {path}", hint="masks are 8-bit images, black = ignore")
+        m = cv2.resize(m, frames.sfm_size, interpolation=cv2.INTER_NEAREST)
+        cv2.imwrite(str(out / f"{f.name}.jpg.png"), np.where(m > 127, 255, 0).astype(np.uint8))
+        found += 1
+    if found == 0:
+        raise CvdError(f"no mask in {mask_dir} matches a frame", hint="name masks like the input frames, e.g. 000000.png")
+    return found
+
+
+def _camera_to_opencv(camera) -> tuple[np.ndarray, np.ndarray]:
+    """COLMAP camera -> (K in our pixel-centre convention, OpenCV distortion (5,))."""
+    p = np.asarray(camera.params, float)
+    model = camera.model.name
+    dist = np.zeros(5)
+    if model == "SIMPLE_PINHOLE":
+        f, cx, cy = p
+        fx = fy = f
+    elif model == "PINHOLE":
+        fx, fy, cx, cy = p
+    elif model == "SIMPLE_RADIAL":
+        f, cx, cy, dist[0] = p
+        fx = fy = f
+    elif model == "RADIAL":
+        f, cx, cy, dist[0], dist[1] = p
+        fx = fy = f
+    elif model == "OPENCV":
+        fx, fy, cx, cy, dist[0], dist[1], dist[2], dist[3] = p
+    else:
+        raise CvdError(f"camera model {model} is not supported for undistortion", hint="use --camera-model SIMPLE_RADIAL")
+    return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]]), dist
+
+
+def rescale_intrinsics(K: np.ndarray, src_size, dst_size) -> np.ndarray:
+    """K for an image resized from ``src_size`` (W, H) to ``dst_size`` (pixel centres at integers)."""
+    sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]
+    A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    return A @ K
+
+
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
+    y = np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
+    z = np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
+    x = np.copysign(x, R[2, 1] - R[1, 2])
+    y = np.copysign(y, R[0, 2] - R[2, 0])
+    z = np.copysign(z, R[1, 0] - R[0, 1])
+    q = np.array([w, x, y, z])
+    return q / np.linalg.norm(q)
+
+
+def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, w: float) -> np.ndarray:
+    """cam_from_world between two poses: rotation slerp, camera-centre lerp, ``w`` in [0, 1]."""
+    q0, q1 = _quat_from_matrix(T0[:3, :3]), _quat_from_matrix(T1[:3, :3])
+    if q0 @ q1 < 0:
+        q1 = -q1
+    dot = np.clip(q0 @ q1, -1, 1)
+    theta = np.arccos(dot)
+    q = q0 if theta < 1e-9 else (np.sin((1 - w) * theta) * q0 + np.sin(w * theta) * q1) / np.sin(theta)
+    R = _matrix_from_quat(q)
+    c = (1 - w) * (-T0[:3, :3].T @ T0[:3, 3]) + w * (-T1[:3, :3].T @ T1[:3, 3])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, -R @ c
+    return T
+
+
+def fill_unregistered(poses: list[np.ndarray | None], max_run: int) -> tuple[list[np.ndarray | None], list[bool]]:
+    """Interpolate interior runs of missing poses no longer than ``max_run``.
+
+    Returns the poses (None where still missing) and a per-frame flag of which were interpolated.
+    """
+    out, interpolated = list(poses), [False] * len(poses)
+    known = [k for k, p in enumerate(poses) if p is not None]
+    for a, b in zip(known[:-1], known[1:]):
+        if 1 < b - a <= max_run + 1:
+            for k in range(a + 1, b):
+                out[k] = interpolate_pose(poses[a], poses[b], (k - a) / (b - a))
+                interpolated[k] = True
+    return out, interpolated
+
+
+def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_intrinsics: bool) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    if mapper == "incremental":
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = cfg.threads
+        if fixed_intrinsics:
+            opts.ba_refine_focal_length = False
+            opts.ba_refine_principal_point = False
+            opts.ba_refine_extra_params = False
+        return pycolmap.incremental_mapping(db, images, out, opts)
+    opts = pycolmap.GlobalPipelineOptions()
+    return pycolmap.global_mapping(db, images, out, opts)
+
+
+def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str, dict]:
+    db = root / "database.db"
+    images = frames.root / "sfm"
+    names = [f"{f.name}.jpg" for f in frames.frames]
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = cfg.camera_model
+    fixed = cfg.intrinsics is not None
+    if fixed:
+        K_in = np.array([[cfg.intrinsics[0], 0, cfg.intrinsics[2]], [0, cfg.intrinsics[1], cfg.intrinsics[3]], [0, 0, 1]])
+        K_s = rescale_intrinsics(K_in, frames.input_size, frames.sfm_size)
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = ",".join(str(v) for v in (K_s[0, 0], K_s[1, 1], K_s[0, 2] + 0.5, K_s[1, 2] + 0.5))
+    if cfg.mask_dir is not None:
+        _write_masks(frames, Path(cfg.mask_dir), root / "masks")
+        reader.mask_path = str(root / "masks")
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = cfg.threads
+    extraction.sift.max_num_features = cfg.max_features
+    pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = cfg.threads
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = cfg.overlap
+    pairing.quadratic_overlap = True
+    pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+    _check_parallax(db, cfg, root)
+
+    tried = {}
+    best, best_mapper = None, cfg.mapper
+    order = [cfg.mapper] + ([m for m in MAPPERS if m != cfg.mapper] if cfg.fallback_global else [])
+    for mapper in order:
+        recs = _map(cfg, mapper, db, images, root / f"sparse_{mapper}", fixed)
+        rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
+        n = rec.num_reg_images() if rec is not None else 0
+        tried[mapper] = n
+        if rec is not None and (best is None or n > best.num_reg_images()):
+            best, best_mapper = rec, mapper
+        if n >= cfg.fallback_below * len(names):
+            break
+    return best, best_mapper, tried
+
+
+def _check_parallax(db: Path, cfg: SfmConfig, root: Path) -> None:
+    """Fail early when the camera only rotates: then one homography maps nearly all
+    verified matches of every pair (within 1 px), while scenes seen with parallax
+    leave many points off it. The mappers would otherwise invent translation."""
+    fractions = []
+    with pycolmap.Database.open(db) as d:
+        pair_ids, geometries = d.read_two_view_geometries()
+        keypoints = {im.image_id: d.read_keypoints(im.image_id) for im in d.read_all_images()}
+    for pair_id, g in zip(pair_ids, geometries):
+        m = g.inlier_matches
+        if len(m) < 30:
+            continue
+        i, j = pycolmap.pair_id_to_image_pair(pair_id)
+        _, inliers = cv2.findHomography(keypoints[i][m[:, 0], :2], keypoints[j][m[:, 1], :2], cv2.RANSAC, 1.0)
+        if inliers is not None:
+            fractions.append(float(inliers.mean()))
+    if len(fractions) >= 5 and np.median(fractions) >= cfg.max_homography_inliers:
+        raise CvdError(
+            f"structure from motion (sfm stage): in {len(fractions)} matched frame pairs a camera rotation alone "
+            f"explains {100 * np.median(fractions):.1f} % of the matches (median), so depth cannot be triangulated",
+            hint="the camera barely translates (a pan from one spot); record the clip while moving sideways. "
+                 f"The work folder {root} is kept for inspection",
+            code=EXIT_RECONSTRUCTION,
+        )
+
+
+def _fail(n_reg: int, n: int, root: Path) -> CvdError:
+    return CvdError(
+        f"structure from motion (sfm stage) registered {n_reg} of {n} frames",
+        hint="likely causes: little camera translation (the camera only rotates), too few features "
+             "(texture-less or blurry frames) or mostly moving content; try a clip with sideways motion, "
+             f"--mask-dir for moving objects, or --intrinsics. The work folder {root} is kept for inspection",
+        code=EXIT_RECONSTRUCTION,
+    )
+
+
+def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str) -> tuple[Reconstruction, str]:
+    """Run (or reuse) the SfM stage on the frames stage's output."""
+    _validate(cfg)
+    stage = StageDir(work, "sfm")
+    key = fingerprint("sfm", cfg, upstream_key)
+    if stage.is_done(key):
+        return Reconstruction.load(stage.path), key
+    root = stage.begin()
+    logging.getLogger("pycolmap").setLevel(logging.WARNING)
+    rec, mapper, tried = _run_colmap(frames, cfg, root)
+    n = len(frames.frames)
+    n_reg = rec.num_reg_images() if rec is not None else 0
+    if n_reg < max(2, cfg.min_registered * n):
+        raise _fail(n_reg, n, root)
+
+    cam = next(iter(rec.cameras.values()))
+    K_sfm, dist = _camera_to_opencv(cam)
+    K_d = rescale_intrinsics(K_sfm, (cam.width, cam.height), frames.depth_size)
+    by_name = {img.name: img for img in rec.images.values() if img.has_pose}
+    poses = []
+    for f in frames.frames:
+        img = by_name.get(f"{f.name}.jpg")
+        poses.append(None if img is None else np.vstack([img.cam_from_world().matrix(), [0, 0, 0, 1]]))
+    poses, interpolated = fill_unregistered(poses, cfg.max_interpolated_run)
+
+    keep = [k for k, p in enumerate(poses) if p is not None]
+    index_of = {by_name[f"{frames.frames[k].name}.jpg"].image_id: new for new, k in enumerate(keep)
+                if f"{frames.frames[k].name}.jpg" in by_name}
+    xyz, obs_f, obs_p = [], [], []
+    for pid, p in rec.points3D.items():
+        frames_seen = [index_of[e.image_id] for e in p.track.elements if e.image_id in index_of]
+        if len(frames_seen) < 2:
+            continue
+        for fi in set(frames_seen):
+            obs_f.append(fi)
+            obs_p.append(len(xyz))
+        xyz.append(p.xyz)
+    xyz = np.asarray(xyz, float).reshape(-1, 3)
+    obs_f, obs_p = np.asarray(obs_f, np.int64), np.asarray(obs_p, np.int64)
+
+    # scale: median depth of the sparse points over all their observations = 1
+    P = np.stack([poses[k] for k in keep])
+    z = np.einsum("mij,mj->mi", P[obs_f][:, :3, :3], xyz[obs_p])[:, 2] + P[obs_f][:, 2, 3]
+    scale = 1.0 / float(np.median(z[z > 0])) if (z > 0).any() else 1.0
+    xyz *= scale
+    P[:, :3, 3] *= scale
+
+    (root / "images").mkdir()
+    W, H = frames.depth_size
+    map1, map2 = cv2.initUndistortRectifyMap(K_d, dist, None, K_d, (W, H), cv2.CV_32FC1)
+    out_frames = []
+    for new, k in enumerate(keep):
+        f = frames.frames[k]
+        img = cv2.imread(str(frames.depth_path(f.name)), cv2.IMREAD_COLOR)
+        und = cv2.remap(img, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) if dist.any() else img
+        cv2.imwrite(str(root / "images" / f"{f.name}.png"), und)
+        out_frames.append(FrameCamera(f.name, f.source_index, f.timestamp, K_d, P[new], not interpolated[k]))
+    cameras = Cameras(W, H, "sfm", out_frames)
+    write_json_atomic(root / "cameras.json", cameras.to_json())
+    np.savez(root / "points.npz", xyz=xyz, obs_frame=obs_f, obs_point=obs_p)
+    for p in root.glob("sparse_*"):
+        shutil.rmtree(p)
+    (root / "database.db").unlink(missing_ok=True)
+    summary = {
+        "mapper": mapper, "registered_by_mapper": tried, "frames": n, "registered": n_reg,
+        "interpolated": int(sum(interpolated)), "dropped": n - len(keep), "points": int(len(xyz)),
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        "camera_model": cam.model.name, "camera_params": [float(v) for v in cam.params], "scale_to_unit_median_depth": scale,
+    }
+    stage.finish(key, summary)
+    return Reconstruction.load(root), key

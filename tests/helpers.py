@@ -1,0 +1,51 @@
+"""Small builders shared by tests: clips with special properties."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cvd.synth.camera import intrinsics_from_fov, rotation
+from cvd.synth.render import Renderer
+from cvd.synth.scenes import build_scene
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: float = 10.0) -> Path:
+    """Write BGR frames as an mp4v video."""
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for f in frames:
+        vw.write(f)
+    vw.release()
+    return path
+
+
+def set_mp4_rotation(path: Path, degrees: int = 90) -> None:
+    """Set the display matrix of the first track (what phones write for portrait clips)."""
+    data = bytearray(path.read_bytes())
+    k = data.find(b"tkhd")
+    version = data[k + 4]
+    offset = k + 8 + (28 if version == 1 else 20) + 16
+    c, s = {90: (0, 1), 180: (-1, 0), 270: (0, -1)}[degrees]
+    one = 1 << 16
+    data[offset:offset + 36] = struct.pack(">9i", c * one, s * one, 0, -s * one, c * one, 0, 0, 0, 1 << 30)
+    path.write_bytes(bytes(data))
+
+
+def render_rotation_only(folder: Path, n: int = 12, size=(240, 136), seed: int = 3) -> Path:
+    """Frames of a camera that pans from a fixed point (no parallax)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    scene = build_scene("room", seed)
+    renderer = Renderer(scene)
+    K = intrinsics_from_fov(*size, 62)
+    c, T0 = scene.path.centre(0.5), scene.path.cam_from_world(0.5)
+    for k in range(n):
+        R = rotation(np.array([0, np.radians(-10 + 20 * k / (n - 1)), 0])) @ T0[:3, :3]
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, -R @ c
+        v = renderer.render(K, T, *size)
+        cv2.imwrite(str(folder / f"{k:06d}.png"), (v.rgb[..., ::-1] * 255).astype(np.uint8))
+    return folder

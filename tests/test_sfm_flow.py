@@ -1,0 +1,127 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cvd.errors import CvdError
+from cvd.metrics import flow_metrics, pose_metrics
+from cvd.pipeline import ProcessConfig, process
+from cvd.result import ResultFolder
+from cvd.sfm import fill_unregistered
+from cvd.synth import SynthConfig, render_clip
+from cvd.synth.scenes import Scene, SceneObject, quad
+from cvd.synth.textures import make_texture, mip_pyramid
+from tests.helpers import render_rotation_only
+
+
+@pytest.fixture(scope="module")
+def room_run(tmp_path_factory):
+    """24 rendered frames through frames -> sfm -> pairs -> flow."""
+    root = tmp_path_factory.mktemp("sfm")
+    gt = render_clip(SynthConfig(scene="room", frames=24, width=320, height=180, seed=101), root / "gt", progress=False)
+    result = process(gt.frames_dir, root / "out", stop_after="flow", progress=False)
+    return gt, result
+
+
+def _poses(gt, out):
+    by_index = {f.source_index: f.cam_from_world for f in gt.read_cameras().frames}
+    cams = ResultFolder(out).read_cameras()
+    return np.stack([f.cam_from_world for f in cams.frames]), np.stack([by_index[f.source_index] for f in cams.frames])
+
+
+def test_poses_are_accurate(room_run):
+    gt, result = room_run
+    assert result.report["stages"]["sfm"]["registered"] == 24
+    m = pose_metrics(*_poses(gt, result.out))
+    assert m["rotation_error_deg_median"] < 0.5
+    assert m["ate_percent"] < 1.0
+
+
+def test_flow_is_accurate_and_masks_keep_most_visible_pixels(room_run):
+    gt, result = room_run
+    m = flow_metrics(result.out / "work" / "flow", result.out, gt.root)
+    assert m[1]["median_epe"] < 1.0
+    assert m[1]["under_3px"] >= 0.95
+    assert m[1]["keep_rate"] >= 0.6
+    assert max(m) >= 8  # the hierarchy reaches long gaps
+    assert result.report["stages"]["pairs"]["per_frame"] < 3.5
+
+
+def test_stages_are_cached_and_rerun_on_change(room_run, tmp_path):
+    gt, result = room_run
+    record = result.out / "work" / "sfm" / "stage.json"
+    before = record.stat().st_mtime_ns
+    again = process(gt.frames_dir, result.out, stop_after="flow", resume=True, progress=False)
+    assert record.stat().st_mtime_ns == before
+    assert again.report["seconds"]["sfm"] < 1.0
+    cfg = ProcessConfig()
+    cfg.sfm.overlap = 6
+    process(gt.frames_dir, result.out, cfg, stop_after="sfm", resume=True, progress=False)
+    assert record.stat().st_mtime_ns != before
+
+
+def test_interpolated_pose_of_an_unregistered_frame(room_clip):
+    poses = list(room_clip.read_cameras().poses())
+    truth = poses[7].copy()
+    poses[7] = None
+    filled, flags = fill_unregistered(poses, max_run=5)
+    assert flags[7] and sum(flags) == 1
+    rel = filled[7] @ np.linalg.inv(truth)
+    angle = np.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 0.3
+    c_err = np.linalg.norm(-filled[7][:3, :3].T @ filled[7][:3, 3] + truth[:3, :3].T @ truth[:3, 3])
+    assert c_err < 0.02
+    poses[0] = None  # not interior: stays missing
+    filled, flags = fill_unregistered(poses, max_run=5)
+    assert filled[0] is None and not flags[0]
+
+
+def test_rotation_only_clip_stops_with_exit_3(tmp_path):
+    frames = render_rotation_only(tmp_path / "pan")
+    p = subprocess.run([sys.executable, "-m", "cvd.cli", "process", str(frames), "--out", str(tmp_path / "out"),
+                        "--stop-after", "sfm", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 3, p.stderr
+    assert "cvd: error: structure from motion" in p.stderr and "rotation" in p.stderr
+    assert (tmp_path / "out" / "work" / "sfm").is_dir()  # kept for inspection
+    assert not (tmp_path / "out" / "report.json").exists()
+
+
+def test_textureless_clip_stops_with_exit_3(tmp_path):
+    import cv2
+
+    from cvd.synth.camera import intrinsics_from_fov, look_at
+    from cvd.synth.render import Renderer
+
+    tex = [mip_pyramid(make_texture("plain", np.random.default_rng(k), 64)) for k in (0, 1)]
+    walls = [quad((-3, 3, -2), (6, 0, 0), (0, 0, 4)), quad((-3, -3, -2), (0, 6, 0), (0, 0, 4))]
+    scene = Scene("plain", [SceneObject(w, k, 50.0) for k, w in enumerate(walls)], tex, np.array([0.3, 0.2, 1.0]))
+    K = intrinsics_from_fov(200, 120, 60)
+    folder = tmp_path / "plain"
+    folder.mkdir()
+    for k in range(10):
+        v = Renderer(scene).render(K, look_at(np.array([0.2 * k - 1, 0, 0]), np.array([-2.0, 3.0, 0])), 200, 120)
+        cv2.imwrite(str(folder / f"{k:03d}.png"), (v.rgb * 255).astype(np.uint8))
+    with pytest.raises(CvdError) as info:
+        process(folder, tmp_path / "out", stop_after="sfm", progress=False)
+    assert info.value.code == 3
+
+
+def test_importing_sfm_first_does_not_break_png_writing(tmp_path):
+    code = ("import cvd.sfm, cv2, numpy as np; "
+            f"assert cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((8, 8, 3), np.uint8))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "x.png").stat().st_size > 0
+
+
+def test_process_bad_inputs(tmp_path, room_run):
+    gt, result = room_run
+    with pytest.raises(CvdError, match="input not found"):
+        process(tmp_path / "nothing.mp4", tmp_path / "o", stop_after="flow")
+    with pytest.raises(CvdError, match="not available"):
+        process(gt.frames_dir, tmp_path / "o")
+    with pytest.raises(CvdError, match="mask folder not found"):
+        cfg = ProcessConfig()
+        cfg.sfm.mask_dir = tmp_path / "no_masks"
+        process(gt.frames_dir, tmp_path / "o2", cfg, stop_after="sfm", progress=False)

@@ -84,7 +84,7 @@ def _cmd_process(args) -> int:
         frames=FramesConfig(fps=args.fps, max_frames=args.max_frames, start=args.start, end=args.end,
                             sfm_long_side=args.sfm_long_side, depth_long_side=args.depth_long_side),
         sfm=SfmConfig(camera_model=args.camera_model, intrinsics=args.intrinsics, mapper=args.mapper,
-                      mask_dir=args.mask_dir),
+                      matching=args.matching, mask_dir=args.mask_dir),
         pairs=PairsConfig(max_gap=args.max_gap),
         flow=FlowConfig(method=args.flow_method, dis_preset=args.dis_preset),
     )
@@ -175,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="known pinhole intrinsics in input-frame pixels; kept fixed")
     g.add_argument("--mapper", choices=["incremental", "global"], default="incremental",
                    help="COLMAP mapper; the other one is tried when too few frames register (default: incremental)")
+    g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default="auto",
+                   help="feature matching: all pairs, or a sliding window plus gaps 2^k; auto = exhaustive "
+                        "up to 64 frames (default: auto)")
     g.add_argument("--mask-dir", type=Path, default=None,
                    help="masks named like the frames (black = ignore, e.g. moving people)")
     g = p.add_argument_group("pairs and flow")

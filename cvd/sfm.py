@@ -1,9 +1,10 @@
 """Stage 2: structure from motion with COLMAP (pycolmap).
 
-SIFT features with one shared camera, sequential matching (with quadratic
-overlap for long-range links; COLMAP's loop detection needs a vocabulary tree
-that cannot be downloaded here), incremental mapping with a fallback to global
-mapping, then undistortion to a pinhole camera at depth resolution.
+SIFT features with one shared camera; exhaustive matching for short clips, else
+sequential matching with quadratic overlap for long-range (loop-closing) links
+(COLMAP's vocabulary-tree loop detection needs a tree that cannot be downloaded
+here); incremental mapping with a fallback to global mapping; a check that the
+camera does not only rotate; undistortion to a pinhole camera at depth resolution.
 
 The reconstruction is scaled so that the median depth of the sparse points over
 all frames is 1; the prior's network units follow the same convention (median
@@ -33,6 +34,7 @@ from .frames import Frames
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
 
 MAPPERS = ("incremental", "global")
+MATCHING = ("auto", "exhaustive", "sequential")
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 
 
@@ -41,8 +43,10 @@ class SfmConfig:
     """camera_model: COLMAP model of the one shared camera; intrinsics: known
     ``fx, fy, cx, cy`` in input-frame pixels (then kept fixed); mapper:
     "incremental" or "global"; fallback_global: retry with the global mapper when
-    fewer than ``fallback_below`` of the frames register; overlap: sequential
-    matching window; mask_dir: black = ignore (moving objects); min_registered:
+    fewer than ``fallback_below`` of the frames register; matching: "exhaustive"
+    (all pairs), "sequential" (window ``overlap`` plus pairs at gaps 2^k) or
+    "auto" (exhaustive up to ``exhaustive_max_frames`` frames: on a rendered orbit
+    clip sequential matching gave 3 deg / ATE 18 %, exhaustive 0.08 deg / 0.11 %); mask_dir: black = ignore (moving objects); min_registered:
     fraction below which the stage fails with exit code 3; max_homography_inliers:
     median fraction of a pair's verified matches that one homography explains,
     at or above which the clip counts as rotation-only (exit code 3); measured
@@ -53,6 +57,8 @@ class SfmConfig:
     camera_model: str = "SIMPLE_RADIAL"
     intrinsics: tuple[float, float, float, float] | None = None
     mapper: str = "incremental"
+    matching: str = "auto"
+    exhaustive_max_frames: int = 64
     fallback_global: bool = True
     fallback_below: float = 0.9
     overlap: int = 10
@@ -91,6 +97,8 @@ class Reconstruction:
 def _validate(cfg: SfmConfig) -> None:
     if cfg.mapper not in MAPPERS:
         raise CvdError(f"unknown mapper {cfg.mapper!r}", hint=f"choose one of {', '.join(MAPPERS)}")
+    if cfg.matching not in MATCHING:
+        raise CvdError(f"unknown matching {cfg.matching!r}", hint=f"choose one of {', '.join(MATCHING)}")
     if cfg.camera_model not in CAMERA_MODELS:
         raise CvdError(f"unsupported camera model {cfg.camera_model!r}", hint=f"choose one of {', '.join(CAMERA_MODELS)}")
     if cfg.mask_dir is not None and not Path(cfg.mask_dir).is_dir():
@@ -233,10 +241,13 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.threads
-    pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = cfg.overlap
-    pairing.quadratic_overlap = True
-    pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+    if cfg.matching == "exhaustive" or (cfg.matching == "auto" and len(names) <= cfg.exhaustive_max_frames):
+        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = cfg.overlap
+        pairing.quadratic_overlap = True
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
     _check_parallax(db, cfg, root)
 
     tried = {}

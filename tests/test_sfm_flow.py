@@ -125,3 +125,17 @@ def test_process_bad_inputs(tmp_path, room_run):
         cfg = ProcessConfig()
         cfg.sfm.mask_dir = tmp_path / "no_masks"
         process(gt.frames_dir, tmp_path / "o2", cfg, stop_after="sfm", progress=False)
+
+
+def test_real_short_clip_finishes_or_stops_cleanly(tmp_path):
+    from tests.conftest import real_clip
+
+    clip = real_clip("demo2.mp4")
+    p = subprocess.run([sys.executable, "-m", "cvd.cli", "process", str(clip), "--out", str(tmp_path / "out"),
+                        "--stop-after", "flow", "--quiet"], capture_output=True, text=True, timeout=600)
+    assert p.returncode in (0, 3), p.stderr
+    assert "Traceback" not in p.stderr
+    if p.returncode == 0:
+        assert (tmp_path / "out" / "cameras.json").is_file()
+    else:
+        assert p.stderr.startswith("cvd: error: structure from motion")

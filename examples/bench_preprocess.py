@@ -1,0 +1,121 @@
+"""Benchmark of the preprocessing stages (frames, SfM, pairs, flow) on rendered clips.
+
+    python examples/bench_preprocess.py --out runs/bench_pre --frames 60 --clips room:31 orbit:32 street:33
+    python examples/bench_preprocess.py --out runs/bench_pre --clips room:34 --moving-objects 2
+    python examples/bench_preprocess.py --out runs/bench_pre --frames 100 --clips room:35   # timing
+
+Each clip is rendered with ``cvd synth``, processed with ``cvd process --stop-after flow`` in a
+subprocess (so its peak memory is its own), then scored against the ground truth: pose errors,
+flow end-point error and mask keep rate (consecutive frames), and with moving objects the share
+of their pixels that the forward-backward and epipolar checks remove (masks go to SfM only).
+Prints a table and writes OUT/results.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cvd.flow import FlowConfig, FlowStore, epipolar_distance, forward_backward_mask
+from cvd.metrics import flow_metrics, pose_metrics
+from cvd.result import ResultFolder
+
+
+def moving_pixel_removal(out: Path, gt: ResultFolder) -> dict:
+    """Share of moving-object pixels (gap-1 pairs) that each check removes, without user masks."""
+    cfg = FlowConfig()
+    store = FlowStore(out / "work" / "flow")
+    cams = ResultFolder(out).read_cameras()
+    by_index = {f.source_index: f for f in gt.read_cameras().frames}
+    total = fb_removed = epi_removed = both_removed = 0
+    for i, j in store.pairs:
+        if j - i != 1:
+            continue
+        pf = store.load(i, j)
+        ci, cj = cams.frames[i], cams.frames[j]
+        m = cv2.imread(str(gt.root / "masks" / f"{by_index[ci.source_index].name}.png"), cv2.IMREAD_GRAYSCALE)
+        moving = cv2.resize(m, (cams.width, cams.height), interpolation=cv2.INTER_NEAREST) < 128
+        fb = forward_backward_mask(pf.flow_ij, pf.flow_ji, cfg.fb_abs_px, cfg.fb_rel)
+        d = epipolar_distance(pf.flow_ij, ci.K, cj.K, cj.cam_from_world @ np.linalg.inv(ci.cam_from_world))
+        epi = d < cfg.epipolar_px
+        total += int(moving.sum())
+        fb_removed += int((moving & ~fb).sum())
+        epi_removed += int((moving & ~epi).sum())
+        both_removed += int((moving & ~(fb & epi)).sum())
+    return {"epipolar": epi_removed / max(total, 1), "forward_backward": fb_removed / max(total, 1),
+            "both": both_removed / max(total, 1), "moving_pixels": total}
+
+
+def run_clip(scene: str, seed: int, args) -> dict:
+    root = args.out / f"{scene}_{seed}_{args.frames}f{'_moving' if args.moving_objects else ''}"
+    gt_dir, out = root / "gt", root / "out"
+    w, h = args.size.split("x")
+    subprocess.run([sys.executable, "-m", "cvd.cli", "synth", str(gt_dir), "--scene", scene, "--frames", str(args.frames),
+                    "--size", args.size, "--seed", str(seed), "--moving-objects", str(args.moving_objects),
+                    "--overwrite", "--quiet"], check=True)
+    src = gt_dir / "video.mp4" if args.input == "video" else gt_dir / "frames"
+    cmd = [sys.executable, "-m", "cvd.cli", "process", str(src), "--out", str(out), "--stop-after", "flow",
+           "--overwrite", "--quiet"]
+    if args.moving_objects:
+        cmd += ["--mask-dir", str(gt_dir / "masks")]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    row = {"clip": root.name, "scene": scene, "seed": seed, "frames": args.frames, "input": args.input, "exit": p.returncode}
+    if p.returncode != 0:
+        row["error"] = p.stderr.strip().splitlines()[0] if p.stderr.strip() else "?"
+        return row
+    report = json.loads((out / "report.json").read_text())
+    gt = ResultFolder(gt_dir)
+    cams = ResultFolder(out).read_cameras()
+    by_index = {f.source_index: f.cam_from_world for f in gt.read_cameras().frames}
+    poses = pose_metrics(cams.poses(), np.stack([by_index[f.source_index] for f in cams.frames]))
+    flows = flow_metrics(out / "work" / "flow", out, gt_dir, moving_masks=bool(args.moving_objects))
+    row.update({
+        "registered": report["stages"]["sfm"]["registered"], "mapper": report["stages"]["sfm"]["mapper"],
+        "rot_deg": poses["rotation_error_deg_median"], "ate_pct": poses["ate_percent"],
+        "pairs": report["stages"]["pairs"]["pairs"], "flow_gap1": flows[1], "flow": flows,
+        "seconds": report["seconds"], "peak_rss_mb": report["peak_rss_mb"],
+        "flow_bytes": json.loads((out / "work" / "flow" / "stage.json").read_text())["summary"]["bytes"],
+    })
+    if args.moving_objects:
+        row["moving_removed"] = moving_pixel_removal(out, gt)
+    return row
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_pre"))
+    ap.add_argument("--clips", nargs="+", default=["room:31", "orbit:32", "street:33"], help="scene:seed ...")
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--size", default="640x360")
+    ap.add_argument("--input", choices=["frames", "video"], default="frames",
+                    help="feed the PNG frames folder or the mp4v video.mp4 to cvd process")
+    ap.add_argument("--moving-objects", type=int, default=0)
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for spec in args.clips:
+        scene, seed = spec.split(":")
+        row = run_clip(scene, int(seed), args)
+        rows.append(row)
+        if row["exit"]:
+            print(f"{row['clip']:28s} exit {row['exit']}: {row['error']}", flush=True)
+            continue
+        f1, s = row["flow_gap1"], row["seconds"]
+        extra = f"  moving removed: epipolar {row['moving_removed']['epipolar']:.2f} fb+epi {row['moving_removed']['both']:.2f}" \
+            if args.moving_objects else ""
+        print(f"{row['clip']:28s} reg {row['registered']}/{row['frames']} ({row['mapper']}) rot {row['rot_deg']:.3f} deg "
+              f"ATE {row['ate_pct']:.2f} %  flow EPE {f1['median_epe']:.3f} px <3px {f1['under_3px']:.3f} keep "
+              f"{f1['keep_rate']:.3f}  pairs {row['pairs']}  time frames {s['frames']:.1f} sfm {s['sfm']:.1f} "
+              f"pairs {s['pairs']:.1f} flow {s['flow']:.1f} s  peak {max(row['peak_rss_mb'].values()):.0f} MB{extra}",
+              flush=True)
+    (args.out / "results.json").write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

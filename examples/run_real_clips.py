@@ -1,0 +1,53 @@
+"""Run the pipeline on every real clip in ../shared/data/real and report how each ends.
+
+    python examples/run_real_clips.py --out runs/real --stop-after flow
+
+A clip must either finish or stop with a clear message (exit code 3 for structure from motion);
+a crash (any other non-zero code, or a Python traceback) or a hang (--timeout) is a failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+
+
+def clips(root: Path) -> list[Path]:
+    return sorted(p for p in root.iterdir() if p.suffix.lower() in {".mp4", ".mov"} or p.is_dir())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--real", type=Path, default=REAL)
+    ap.add_argument("--out", type=Path, default=Path("runs/real"))
+    ap.add_argument("--stop-after", default="flow")
+    ap.add_argument("--timeout", type=float, default=900)
+    args = ap.parse_args()
+    if not args.real.is_dir():
+        print(f"no real clips at {args.real}")
+        return 2
+    bad = 0
+    for clip in clips(args.real):
+        t0 = time.time()
+        cmd = [sys.executable, "-m", "cvd.cli", "process", str(clip), "--out", str(args.out / clip.stem),
+               "--overwrite", "--quiet", "--stop-after", args.stop_after]
+        try:
+            p = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
+            code, err = p.returncode, p.stderr
+        except subprocess.TimeoutExpired:
+            code, err = "timeout", ""
+        lines = [line for line in err.splitlines() if line.startswith(("cvd:", "hint:"))]
+        ok = code in (0, 3) and "Traceback" not in err
+        bad += not ok
+        print(f"{clip.name:18s} exit {code}  {time.time() - t0:6.1f} s  {'ok' if ok else 'FAILED'}  {' | '.join(lines)}",
+              flush=True)
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

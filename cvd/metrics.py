@@ -271,7 +271,7 @@ def flow_metrics(flow_dir, pred_dir, gt_dir, moving_masks: bool = False) -> dict
             gflow, _, vis = geometry.rigid_flow(t(da), t(db), t(Ka), t(Kb),
                                                 geometry.relative_pose(t(ga.cam_from_world), t(gb.cam_from_world)))
             gflow, vis = gflow[0].numpy(), vis[0].numpy()
-            s = stats.setdefault(j - i if a < b else j - i, {"epe": [], "visible": 0, "kept_visible": 0,
+            s = stats.setdefault(j - i, {"epe": [], "visible": 0, "kept_visible": 0,
                                                              "moving": 0, "moving_removed": 0})
             if moving_masks:
                 m = cv2.imread(str(gt.root / "masks" / f"{ga.name}.png"), cv2.IMREAD_GRAYSCALE)

@@ -1,0 +1,87 @@
+import os
+
+import pytest
+import torch
+
+from cvd.errors import CvdError
+from cvd.models.pydnet import PyDNet, depth_to_disparity, disparity_to_depth
+from cvd.models.weights import load_into, read_weights, save_weights
+from cvd.train_prior import SyntheticViews, supervised_loss
+
+
+def test_parameter_count_and_multiscale_outputs():
+    net = PyDNet()
+    n = sum(p.numel() for p in net.parameters())
+    assert 1.8e6 <= n <= 2.2e6
+    outs = net(torch.rand(2, 3, 128, 192))
+    assert [tuple(o.shape[-2:]) for o in outs] == [(128 // 2**k, 192 // 2**k) for k in range(1, 7)]
+    assert all(((o > 0) & (o < 1)).all() for o in outs)
+
+
+def test_any_input_size_and_depth_mapping():
+    net = PyDNet().eval()
+    with torch.no_grad():
+        d = net.predict_depth(torch.rand(1, 3, 77, 130))
+    assert d.shape == (1, 77, 130)
+    assert (d >= 0.1 - 1e-4).all() and (d <= 100 + 1e-3).all()
+    x = torch.tensor([0.5, 2.0, 30.0])
+    torch.testing.assert_close(disparity_to_depth(depth_to_disparity(x)), x)
+
+
+def test_weights_round_trip_with_metadata(tmp_path):
+    net = PyDNet()
+    save_weights(net, tmp_path / "w.safetensors", {"steps": 3})
+    other = PyDNet()
+    meta = load_into(other, tmp_path / "w.safetensors")
+    assert meta["steps"] == 3
+    for a, b in zip(net.state_dict().values(), other.state_dict().values()):
+        torch.testing.assert_close(a.half().float(), b)
+
+
+def test_corrupt_and_mismatched_weights_give_clear_errors(tmp_path):
+    path = tmp_path / "w.safetensors"
+    save_weights(PyDNet(), path, {})
+    data = bytearray(path.read_bytes())
+    data[-100] ^= 0xFF
+    (tmp_path / "bad.safetensors").write_bytes(bytes(data))
+    with pytest.raises(CvdError, match="checksum"):
+        read_weights(tmp_path / "bad.safetensors")
+    (tmp_path / "trunc.safetensors").write_bytes(bytes(data[:50]))
+    with pytest.raises(CvdError, match="cannot read"):
+        read_weights(tmp_path / "trunc.safetensors")
+    torch.save({"conv.weight": torch.zeros(3)}, tmp_path / "other.pt")
+    with pytest.raises(CvdError, match="do not fit"):
+        load_into(PyDNet(), tmp_path / "other.pt")
+    with pytest.raises(CvdError, match="not found"):
+        read_weights(tmp_path / "missing.pt")
+
+
+class _Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_pickle_carrying_code_is_refused(tmp_path):
+    marker = tmp_path / "pwned"
+    torch.save({"model": _Payload(str(marker))}, tmp_path / "evil.pt")
+    with pytest.raises(CvdError, match="refusing"):
+        read_weights(tmp_path / "evil.pt")
+    assert not marker.exists()
+
+
+def test_one_training_step_on_synthetic_views_lowers_the_loss():
+    torch.manual_seed(0)
+    images, depths = SyntheticViews(seed=1, width=128, height=64, views_per_scene=4, pool=1).batch(2)
+    net = PyDNet()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(8):
+        loss = supervised_loss(net(images), depths)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.8 * losses[0]

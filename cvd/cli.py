@@ -73,6 +73,19 @@ def _intrinsics(text: str) -> tuple[float, float, float, float]:
     return values
 
 
+def _cmd_predict(args) -> int:
+    from .frames import FramesConfig
+    from .prior import PriorConfig, run_predict
+
+    cfg = PriorConfig(weights=args.weights, batch_size=args.batch_size, device=args.device, threads=args.threads)
+    frames_cfg = FramesConfig(fps=args.fps, max_frames=args.max_frames, depth_long_side=args.depth_long_side,
+                              min_frames=1)
+    result = run_predict(args.input, args.out, cfg, frames_cfg, intrinsics=args.intrinsics, hfov=args.hfov,
+                         overwrite=args.overwrite, progress=not args.quiet)
+    print(f"wrote per-frame prior depth for {len(result.read_cameras().frames)} frames to {result.root}")
+    return 0
+
+
 def _cmd_process(args) -> int:
     from .flow import FlowConfig
     from .frames import FramesConfig
@@ -148,6 +161,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="CPU threads for torch, 0 = all (default: 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train_prior)
+
+    p = sub.add_parser("predict", help="the depth prior alone, frame by frame (the flickering baseline)",
+                       description="Run the PyD-Net prior on every frame of a video, an image folder or a single "
+                                   "image; writes frames/, depth/ (network units) and cameras.json.")
+    p.add_argument("input", type=Path, help="video file, jpg/png image, or folder of images")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--weights", type=Path, default=None, metavar="PATH",
+                   help="PyD-Net checkpoint (default: the weights shipped with cvd)")
+    p.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
+                   help="pinhole intrinsics in input pixels for cameras.json (default: from --hfov)")
+    p.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view when --intrinsics is not given (default: 60)")
+    p.add_argument("--fps", type=float, default=None, help="resample the clip to this frame rate")
+    p.add_argument("--max-frames", type=int, default=None, help="keep at most N frames, uniformly spaced")
+    p.add_argument("--depth-long-side", type=int, default=384, help="long side of the depth maps (default: 384)")
+    p.add_argument("--batch-size", type=int, default=8, help="frames per forward pass (default: 8)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="torch device (default: auto)")
+    p.add_argument("--threads", type=int, default=0, help="CPU threads for torch, 0 = all (default: 0)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_predict)
 
     p = sub.add_parser("process", help="consistent depth for a video or image folder",
                        description="Run the pipeline on a clip: frames -> sfm -> pairs -> flow (-> prior -> "

@@ -22,7 +22,6 @@ from .result import frame_name, read_json, write_json_atomic
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
-MIN_FRAMES = 2
 
 
 @dataclass
@@ -32,7 +31,8 @@ class FramesConfig:
     fps: resample to this rate by timestamp; max_frames: keep at most this many,
     uniformly; start/end: seconds. With none of fps/max_frames, clips of up to
     ``long_clip_frames`` frames keep every frame and longer ones are sampled
-    uniformly to that many. ``folder_fps`` gives image folders their timestamps.
+    uniformly to that many. ``folder_fps`` gives image folders their timestamps;
+    fewer than ``min_frames`` usable frames is an error.
     A frame is dropped as a repeat of the last kept one (a paused clip) when
     fewer than ``duplicate_fraction`` of its pixels at depth resolution differ
     from it by more than 4 grey levels (consecutive frames of slow, smooth
@@ -47,6 +47,7 @@ class FramesConfig:
     depth_long_side: int = 384
     long_clip_frames: int = 300
     folder_fps: float = 30.0
+    min_frames: int = 2
     duplicate_fraction: float = 0.002
 
 
@@ -110,10 +111,12 @@ class _Source:
                 raise CvdError(f"no .jpg or .png images in folder {path}", hint="pass a video file or a folder of images")
             self.files = sorted(files, key=lambda p: natural_key(p.name))
             self.count, self.fps = len(self.files), folder_fps
+        elif path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
+            self.files, self.count, self.fps = [path], 1, folder_fps
         elif path.is_file():
             if path.suffix.lower() not in VIDEO_SUFFIXES:
                 raise CvdError(f"unsupported input {path.name}",
-                               hint=f"pass a video ({', '.join(sorted(VIDEO_SUFFIXES))}) or a folder of images")
+                               hint=f"pass a video ({', '.join(sorted(VIDEO_SUFFIXES))}), an image or a folder of images")
             self.files = None
             cap = cv2.VideoCapture(str(path))
             ok = cap.isOpened() and cap.grab()
@@ -184,8 +187,8 @@ def select_indices(count: int, fps: float, cfg: FramesConfig) -> list[int]:
 def _validate(cfg: FramesConfig) -> None:
     if cfg.fps is not None and cfg.fps <= 0:
         raise CvdError(f"--fps must be positive, got {cfg.fps}")
-    if cfg.max_frames is not None and cfg.max_frames < MIN_FRAMES:
-        raise CvdError(f"--max-frames must be at least {MIN_FRAMES}, got {cfg.max_frames}")
+    if cfg.max_frames is not None and cfg.max_frames < cfg.min_frames:
+        raise CvdError(f"--max-frames must be at least {cfg.min_frames}, got {cfg.max_frames}")
     if cfg.start is not None and cfg.end is not None and cfg.end <= cfg.start:
         raise CvdError(f"--end ({cfg.end}) must be after --start ({cfg.start})")
 
@@ -232,8 +235,8 @@ def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) 
         cv2.imwrite(str(root / "depth" / f"{name}.png"), small)
         kept.append(FrameInfo(name, i, round(i / source.fps, 6)))
         names.append(source.source_name(i))
-    if len(kept) < MIN_FRAMES:
-        raise CvdError(f"only {len(kept)} usable frame(s) in {input_path}",
+    if len(kept) < cfg.min_frames:
+        raise CvdError(f"only {len(kept)} usable frame(s) in {input_path}, at least {cfg.min_frames} needed",
                        hint="the clip is too short or its frames are identical")
     frames = Frames(root, kept, sizes[0], sizes[1], sizes[2], names)
     write_json_atomic(root / "frames.json", {

@@ -23,6 +23,7 @@ import pycolmap  # isort: skip
 
 import logging
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -254,10 +255,11 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str
     best, best_mapper = None, cfg.mapper
     order = [cfg.mapper] + ([m for m in MAPPERS if m != cfg.mapper] if cfg.fallback_global else [])
     for mapper in order:
+        t0 = time.perf_counter()
         recs = _map(cfg, mapper, db, images, root / f"sparse_{mapper}", fixed)
         rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
         n = rec.num_reg_images() if rec is not None else 0
-        tried[mapper] = n
+        tried[mapper] = {"registered": n, "seconds": round(time.perf_counter() - t0, 1)}
         if rec is not None and (best is None or n > best.num_reg_images()):
             best, best_mapper = rec, mapper
         if n >= cfg.fallback_below * len(names):
@@ -365,7 +367,7 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str) -> tuple[
         shutil.rmtree(p)
     (root / "database.db").unlink(missing_ok=True)
     summary = {
-        "mapper": mapper, "registered_by_mapper": tried, "frames": n, "registered": n_reg,
+        "mapper": mapper, "mappers_tried": tried, "frames": n, "registered": n_reg,
         "interpolated": int(sum(interpolated)), "dropped": n - len(keep), "points": int(len(xyz)),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "camera_model": cam.model.name, "camera_params": [float(v) for v in cam.params], "scale_to_unit_median_depth": scale,

@@ -85,3 +85,30 @@ def test_one_training_step_on_synthetic_views_lowers_the_loss():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.8 * losses[0]
+
+
+def test_predict_writes_a_result_folder(tmp_path, room_clip):
+    import json
+    import subprocess
+    import sys
+
+    weights = tmp_path / "w.safetensors"
+    save_weights(PyDNet(), weights, {"note": "untrained"})
+    out = tmp_path / "pred"
+    p = subprocess.run([sys.executable, "-m", "cvd.cli", "predict", str(room_clip.frames_dir), "--out", str(out),
+                        "--weights", str(weights), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    cams = json.loads((out / "cameras.json").read_text())
+    assert len(cams["frames"]) == 20 and not cams["frames"][0]["registered"]
+    assert json.loads((out / "report.json").read_text())["status"] == "complete"
+    from cvd.result import ResultFolder
+    res = ResultFolder(out)
+    d = res.read_depth("000000")
+    assert d.shape == (cams["height"], cams["width"]) and (d > 0).all()
+    single = sorted(room_clip.frames_dir.glob("*.png"))[0]
+    p = subprocess.run([sys.executable, "-m", "cvd.cli", "predict", str(single), "--out", str(tmp_path / "one"),
+                        "--weights", str(weights), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    p = subprocess.run([sys.executable, "-m", "cvd.cli", "predict", str(single), "--out", str(tmp_path / "bad"),
+                        "--weights", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "weights file not found" in p.stderr and "Traceback" not in p.stderr

@@ -84,7 +84,7 @@ class PyDNet(nn.Module):
         H, W = image.shape[-2:]
         ph, pw = (-H) % MULTIPLE, (-W) % MULTIPLE
         x = F.pad(image, (0, pw, 0, ph), mode="replicate") if ph or pw else image
-        disp = self.forward(x)[0]
+        disp = self.forward(x.contiguous(memory_format=torch.channels_last))[0]
         disp = F.interpolate(disp, size=x.shape[-2:], mode="bilinear", align_corners=False)
         return disp[..., :H, :W]
 

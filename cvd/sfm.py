@@ -221,6 +221,7 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
 
 
 def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str, dict]:
+    """Features, matching, parallax check and mapping; returns (model, mapper, diagnostics)."""
     db = root / "database.db"
     images = frames.root / "sfm"
     names = [f"{f.name}.jpg" for f in frames.frames]
@@ -249,7 +250,7 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str
         pairing.overlap = cfg.overlap
         pairing.quadratic_overlap = True
         pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
-    _check_parallax(db, cfg, root)
+    homography_fraction = _check_parallax(db, cfg, root)
 
     tried = {}
     best, best_mapper = None, cfg.mapper
@@ -264,10 +265,10 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str
             best, best_mapper = rec, mapper
         if n >= cfg.fallback_below * len(names):
             break
-    return best, best_mapper, tried
+    return best, best_mapper, {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
 
 
-def _check_parallax(db: Path, cfg: SfmConfig, root: Path) -> None:
+def _check_parallax(db: Path, cfg: SfmConfig, root: Path) -> float:
     """Fail early when the camera only rotates: then one homography maps nearly all
     verified matches of every pair (within 1 px), while scenes seen with parallax
     leave many points off it. The mappers would otherwise invent translation."""
@@ -283,7 +284,8 @@ def _check_parallax(db: Path, cfg: SfmConfig, root: Path) -> None:
         _, inliers = cv2.findHomography(keypoints[i][m[:, 0], :2], keypoints[j][m[:, 1], :2], cv2.RANSAC, 1.0)
         if inliers is not None:
             fractions.append(float(inliers.mean()))
-    if len(fractions) >= 5 and np.median(fractions) >= cfg.max_homography_inliers:
+    median = float(np.median(fractions)) if fractions else float("nan")
+    if len(fractions) >= 5 and median >= cfg.max_homography_inliers:
         raise CvdError(
             f"structure from motion (sfm stage): in {len(fractions)} matched frame pairs a camera rotation alone "
             f"explains {100 * np.median(fractions):.1f} % of the matches (median), so depth cannot be triangulated",
@@ -291,6 +293,7 @@ def _check_parallax(db: Path, cfg: SfmConfig, root: Path) -> None:
                  f"The work folder {root} is kept for inspection",
             code=EXIT_RECONSTRUCTION,
         )
+    return median
 
 
 def _fail(n_reg: int, n: int, root: Path) -> CvdError:
@@ -312,7 +315,7 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str) -> tuple[
         return Reconstruction.load(stage.path), key
     root = stage.begin()
     logging.getLogger("pycolmap").setLevel(logging.WARNING)
-    rec, mapper, tried = _run_colmap(frames, cfg, root)
+    rec, mapper, diagnostics = _run_colmap(frames, cfg, root)
     n = len(frames.frames)
     n_reg = rec.num_reg_images() if rec is not None else 0
     if n_reg < max(2, cfg.min_registered * n):
@@ -367,7 +370,7 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str) -> tuple[
         shutil.rmtree(p)
     (root / "database.db").unlink(missing_ok=True)
     summary = {
-        "mapper": mapper, "mappers_tried": tried, "frames": n, "registered": n_reg,
+        "mapper": mapper, **diagnostics, "frames": n, "registered": n_reg,
         "interpolated": int(sum(interpolated)), "dropped": n - len(keep), "points": int(len(xyz)),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "camera_model": cam.model.name, "camera_params": [float(v) for v in cam.params], "scale_to_unit_median_depth": scale,

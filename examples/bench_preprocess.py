@@ -3,6 +3,7 @@
     python examples/bench_preprocess.py --out runs/bench_pre --frames 60 --clips room:31 orbit:32 street:33
     python examples/bench_preprocess.py --out runs/bench_pre --clips room:34 --moving-objects 2
     python examples/bench_preprocess.py --out runs/bench_pre --frames 100 --clips room:35   # timing
+    python examples/bench_preprocess.py --clips orbit:7 --process-args "--matching sequential"
 
 Each clip is rendered with ``cvd synth``, processed with ``cvd process --stop-after flow`` in a
 subprocess (so its peak memory is its own), then scored against the ground truth: pose errors,
@@ -53,7 +54,8 @@ def moving_pixel_removal(out: Path, gt: ResultFolder) -> dict:
 
 
 def run_clip(scene: str, seed: int, args) -> dict:
-    root = args.out / f"{scene}_{seed}_{args.frames}f{'_moving' if args.moving_objects else ''}"
+    tag = "_".join(a.lstrip("-") for a in args.process_args.split())
+    root = args.out / f"{scene}_{seed}_{args.frames}f{'_moving' if args.moving_objects else ''}{'_' + tag if tag else ''}"
     gt_dir, out = root / "gt", root / "out"
     w, h = args.size.split("x")
     subprocess.run([sys.executable, "-m", "cvd.cli", "synth", str(gt_dir), "--scene", scene, "--frames", str(args.frames),
@@ -64,6 +66,7 @@ def run_clip(scene: str, seed: int, args) -> dict:
            "--overwrite", "--quiet"]
     if args.moving_objects:
         cmd += ["--mask-dir", str(gt_dir / "masks")]
+    cmd += args.process_args.split()
     p = subprocess.run(cmd, capture_output=True, text=True)
     row = {"clip": root.name, "scene": scene, "seed": seed, "frames": args.frames, "input": args.input, "exit": p.returncode}
     if p.returncode != 0:
@@ -96,6 +99,7 @@ def main():
     ap.add_argument("--input", choices=["frames", "video"], default="frames",
                     help="feed the PNG frames folder or the mp4v video.mp4 to cvd process")
     ap.add_argument("--moving-objects", type=int, default=0)
+    ap.add_argument("--process-args", default="", help='extra cvd process options, e.g. "--matching sequential"')
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -139,3 +139,16 @@ def test_real_short_clip_finishes_or_stops_cleanly(tmp_path):
         assert (tmp_path / "out" / "cameras.json").is_file()
     else:
         assert p.stderr.startswith("cvd: error: structure from motion")
+
+
+def test_moving_objects_with_masks(tmp_path):
+    gt = render_clip(SynthConfig(scene="room", frames=24, width=320, height=180, seed=102, moving_objects=2),
+                     tmp_path / "gt", progress=False)
+    cfg = ProcessConfig()
+    cfg.sfm.mask_dir = gt.root / "masks"
+    result = process(gt.frames_dir, tmp_path / "out", cfg, stop_after="flow", progress=False)
+    assert result.report["config"]["sfm"]["mask_dir"] == gt.root / "masks"
+    m = pose_metrics(*_poses(gt, result.out))
+    assert m["rotation_error_deg_median"] < 0.5 and m["ate_percent"] < 1.0
+    flows = flow_metrics(result.out / "work" / "flow", result.out, gt.root, moving_masks=True)
+    assert flows[1]["moving_removed"] > 0.95  # the user's masks also drop moving pixels from the flow

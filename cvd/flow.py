@@ -4,8 +4,8 @@ Flow is computed at depth resolution on the undistorted frames. A flow vector
 is kept when it (1) lands inside the image, (2) passes the forward-backward
 check |f_ij(x) + f_ji(x + f_ij(x))| < fb_abs_px + fb_rel * |f_ij(x)|, (3) lies
 within ``epipolar_px`` of its epipolar line under the SfM poses (drops moving
-objects and mismatches whose motion leaves the line), and (4) is not in a
-user mask. Stored as ``work/flow/IIIIII_JJJJJJ.npz`` (float16 flow, bit-packed
+objects and mismatches whose motion leaves the line) -- and its pixel does not
+leave the line in any other pair of its frame --, and (4) is not in a user mask. Stored as ``work/flow/IIIIII_JJJJJJ.npz`` (float16 flow, bit-packed
 masks), loaded lazily per pair.
 """
 
@@ -33,7 +33,10 @@ class FlowConfig:
     """method: "dis" (default), "deepflow" (cv2.optflow, slower, better at large
     motion) or "farneback"; dis_preset: ultrafast | fast | medium; thresholds
     in pixels at depth resolution; use_masks: also drop pixels that the user's
-    masks (``--mask-dir``) mark as moving."""
+    masks (``--mask-dir``) mark as moving; moving_per_frame: a pixel whose flow
+    passes the forward-backward check but leaves its epipolar line in any pair
+    of its frame is treated as moving in every pair of that frame (slow objects
+    stay within the threshold over one frame but not over several)."""
 
     method: str = "dis"
     dis_preset: str = "medium"
@@ -41,6 +44,7 @@ class FlowConfig:
     fb_rel: float = 0.05
     epipolar_px: float = 2.0
     use_masks: bool = True
+    moving_per_frame: bool = True
 
 
 @dataclass
@@ -112,11 +116,15 @@ class FlowStore:
         self.valid_fraction = {tuple(p): tuple(v) for p, v in zip(index["pairs"], index["valid_fraction"])}
 
     def load(self, i: int, j: int) -> PairFlow:
-        z = np.load(_pair_path(self.root, i, j))
-        h, w = z["flow_ij"].shape[:2]
-        unpack = lambda m: np.unpackbits(m)[: h * w].reshape(h, w).astype(bool)
-        return PairFlow(i, j, z["flow_ij"].astype(np.float32), unpack(z["mask_ij"]),
-                        z["flow_ji"].astype(np.float32), unpack(z["mask_ji"]))
+        return _load_pair(self.root, i, j)
+
+
+def _load_pair(root: Path, i: int, j: int) -> PairFlow:
+    z = np.load(_pair_path(root, i, j))
+    h, w = z["flow_ij"].shape[:2]
+    unpack = lambda m: np.unpackbits(m)[: h * w].reshape(h, w).astype(bool)
+    return PairFlow(i, j, z["flow_ij"].astype(np.float32), unpack(z["mask_ij"]),
+                    z["flow_ji"].astype(np.float32), unpack(z["mask_ji"]))
 
 
 def _user_masks(rec: Reconstruction, size: tuple[int, int]) -> list[np.ndarray | None]:
@@ -137,14 +145,15 @@ def _validate(cfg: FlowConfig) -> None:
 
 
 def pair_masks(flow_ij, flow_ji, cam_i, cam_j, cfg: FlowConfig, user_i=None, user_j=None):
-    """Validity masks of both directions of one pair."""
-    masks = []
+    """Validity masks of both directions of one pair, and for each direction the
+    pixels whose flow is self-consistent but off its epipolar line (likely moving)."""
+    masks, off_line = [], []
     for f_ab, f_ba, ca, cb, ua, ub in ((flow_ij, flow_ji, cam_i, cam_j, user_i, user_j),
                                        (flow_ji, flow_ij, cam_j, cam_i, user_j, user_i)):
         m = forward_backward_mask(f_ab, f_ba, cfg.fb_abs_px, cfg.fb_rel)
         d = epipolar_distance(f_ab, ca.K, cb.K, cb.cam_from_world @ np.linalg.inv(ca.cam_from_world))
-        if d is not None:
-            m &= d < cfg.epipolar_px
+        off = np.zeros_like(m) if d is None else m & (d >= cfg.epipolar_px)
+        m &= ~off
         if ua is not None:
             m &= ua
         if ub is not None:
@@ -154,7 +163,13 @@ def pair_masks(flow_ij, flow_ji, cam_i, cam_j, cfg: FlowConfig, user_i=None, use
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             m &= landed > 0
         masks.append(m)
-    return masks
+        off_line.append(off)
+    return masks, off_line
+
+
+def _save_pair(root: Path, i: int, j: int, f_ij, f_ji, m_ij, m_ji) -> None:
+    np.savez(_pair_path(root, i, j), flow_ij=f_ij.astype(np.float16), flow_ji=f_ji.astype(np.float16),
+             mask_ij=np.packbits(m_ij), mask_ji=np.packbits(m_ji))
 
 
 def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: FlowConfig, upstream_key: str,
@@ -182,16 +197,26 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
             grey_cache[k] = img
         return grey_cache[k]
 
+    h, w = size[1], size[0]
+    moving = [np.zeros((h, w), bool) for _ in frames]
     fractions = []
     for i, j in tqdm(pairs, desc="flow", unit="pair", disable=not progress):
         f_ij = estimate(grey(i), grey(j))
         f_ji = estimate(grey(j), grey(i))
-        m_ij, m_ji = pair_masks(f_ij, f_ji, frames[i], frames[j], cfg, user[i], user[j])
-        np.savez(_pair_path(root, i, j), flow_ij=f_ij.astype(np.float16), flow_ji=f_ji.astype(np.float16),
-                 mask_ij=np.packbits(m_ij), mask_ji=np.packbits(m_ji))
+        (m_ij, m_ji), (off_ij, off_ji) = pair_masks(f_ij, f_ji, frames[i], frames[j], cfg, user[i], user[j])
+        moving[i] |= off_ij
+        moving[j] |= off_ji
+        _save_pair(root, i, j, f_ij, f_ji, m_ij, m_ji)
         fractions.append((float(m_ij.mean()), float(m_ji.mean())))
+    if cfg.moving_per_frame:
+        for k, (i, j) in enumerate(pairs):
+            pf = _load_pair(root, i, j)
+            m_ij, m_ji = pf.mask_ij & ~moving[i], pf.mask_ji & ~moving[j]
+            _save_pair(root, i, j, pf.flow_ij, pf.flow_ji, m_ij, m_ji)
+            fractions[k] = (float(m_ij.mean()), float(m_ji.mean()))
     write_json_atomic(root / "index.json", {"pairs": pairs, "valid_fraction": fractions})
     mean_valid = float(np.mean(fractions)) if fractions else 0.0
     stage.finish(key, {"pairs": len(pairs), "mean_valid_fraction": mean_valid,
+                       "moving_fraction": float(np.mean([m.mean() for m in moving])) if moving else 0.0,
                        "bytes": int(sum(p.stat().st_size for p in root.glob("*.npz")))})
     return FlowStore(root), key

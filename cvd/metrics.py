@@ -291,5 +291,6 @@ def flow_metrics(flow_dir, pred_dir, gt_dir, moving_masks: bool = False) -> dict
             "under_3px": float((e < 3).mean()) if e.size else float("nan"),
             "keep_rate": s["kept_visible"] / max(s["visible"], 1),
             "moving_removed": s["moving_removed"] / s["moving"] if s["moving"] else None,
+            "moving_pixels": s["moving"],
         }
     return out

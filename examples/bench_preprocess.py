@@ -8,7 +8,8 @@
 Each clip is rendered with ``cvd synth``, processed with ``cvd process --stop-after flow`` in a
 subprocess (so its peak memory is its own), then scored against the ground truth: pose errors,
 flow end-point error and mask keep rate (consecutive frames), and with moving objects the share
-of their pixels that the forward-backward and epipolar checks remove (masks go to SfM only).
+of their pixels that the flow checks remove by themselves (the flow stage is rerun with the
+user masks off; the masks still go to SfM).
 Prints a table and writes OUT/results.json.
 """
 
@@ -20,37 +21,25 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from cvd.flow import FlowConfig, FlowStore, epipolar_distance, forward_backward_mask
+from cvd import flow
+from cvd.flow import FlowConfig
 from cvd.metrics import flow_metrics, pose_metrics
 from cvd.result import ResultFolder
+from cvd.sfm import Reconstruction
 
 
 def moving_pixel_removal(out: Path, gt: ResultFolder) -> dict:
-    """Share of moving-object pixels (gap-1 pairs) that each check removes, without user masks."""
-    cfg = FlowConfig()
-    store = FlowStore(out / "work" / "flow")
-    cams = ResultFolder(out).read_cameras()
-    by_index = {f.source_index: f for f in gt.read_cameras().frames}
-    total = fb_removed = epi_removed = both_removed = 0
-    for i, j in store.pairs:
-        if j - i != 1:
-            continue
-        pf = store.load(i, j)
-        ci, cj = cams.frames[i], cams.frames[j]
-        m = cv2.imread(str(gt.root / "masks" / f"{by_index[ci.source_index].name}.png"), cv2.IMREAD_GRAYSCALE)
-        moving = cv2.resize(m, (cams.width, cams.height), interpolation=cv2.INTER_NEAREST) < 128
-        fb = forward_backward_mask(pf.flow_ij, pf.flow_ji, cfg.fb_abs_px, cfg.fb_rel)
-        d = epipolar_distance(pf.flow_ij, ci.K, cj.K, cj.cam_from_world @ np.linalg.inv(ci.cam_from_world))
-        epi = d < cfg.epipolar_px
-        total += int(moving.sum())
-        fb_removed += int((moving & ~fb).sum())
-        epi_removed += int((moving & ~epi).sum())
-        both_removed += int((moving & ~(fb & epi)).sum())
-    return {"epipolar": epi_removed / max(total, 1), "forward_backward": fb_removed / max(total, 1),
-            "both": both_removed / max(total, 1), "moving_pixels": total}
+    """Share of moving-object pixels that the flow stage's own checks remove: the flow stage
+    is rerun on the same poses and pairs with the user masks switched off."""
+    rec = Reconstruction.load(out / "work" / "sfm")
+    pairs = [tuple(p) for p in json.loads((out / "work" / "pairs" / "pairs.json").read_text())["pairs"]]
+    flow.run(rec, pairs, out / "work_unmasked", FlowConfig(use_masks=False), "unmasked", progress=False)
+    per_gap = flow_metrics(out / "work_unmasked" / "flow", out, gt.root, moving_masks=True)
+    total = sum(v["moving_pixels"] for v in per_gap.values())
+    removed = sum(v["moving_removed"] * v["moving_pixels"] for v in per_gap.values())
+    return {"all_pairs": removed / max(total, 1), "per_gap": {g: v["moving_removed"] for g, v in per_gap.items()}}
 
 
 def run_clip(scene: str, seed: int, args) -> dict:
@@ -111,8 +100,9 @@ def main():
             print(f"{row['clip']:28s} exit {row['exit']}: {row['error']}", flush=True)
             continue
         f1, s = row["flow_gap1"], row["seconds"]
-        extra = f"  moving removed: epipolar {row['moving_removed']['epipolar']:.2f} fb+epi {row['moving_removed']['both']:.2f}" \
-            if args.moving_objects else ""
+        mr = row.get("moving_removed", {})
+        extra = ("  moving pixels removed without masks: all pairs {:.2f}; by gap {}".format(
+            mr["all_pairs"], " ".join(f"{g}:{v:.2f}" for g, v in mr["per_gap"].items()))) if mr else ""
         print(f"{row['clip']:28s} reg {row['registered']}/{row['frames']} ({row['mapper']}) rot {row['rot_deg']:.3f} deg "
               f"ATE {row['ate_pct']:.2f} %  flow EPE {f1['median_epe']:.3f} px <3px {f1['under_3px']:.3f} keep "
               f"{f1['keep_rate']:.3f}  pairs {row['pairs']}  time frames {s['frames']:.1f} sfm {s['sfm']:.1f} "

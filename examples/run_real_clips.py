@@ -2,8 +2,9 @@
 
     python examples/run_real_clips.py --out runs/real --stop-after flow
 
-A clip must either finish or stop with a clear message (exit code 3 for structure from motion);
-a crash (any other non-zero code, or a Python traceback) or a hang (--timeout) is a failure.
+A clip must either finish or stop with a clear one-line message: exit code 3 when structure
+from motion cannot explain it, 2 when the input is not a clip (e.g. frames of different sizes).
+A crash (any other code, or a Python traceback) or a hang (--timeout) is a failure.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def main() -> int:
         except subprocess.TimeoutExpired:
             code, err = "timeout", ""
         lines = [line for line in err.splitlines() if line.startswith(("cvd:", "hint:"))]
-        ok = code in (0, 3) and "Traceback" not in err
+        ok = code == 0 or (code in (2, 3) and err.startswith("cvd: error:") and "Traceback" not in err)
         bad += not ok
         print(f"{clip.name:18s} exit {code}  {time.time() - t0:6.1f} s  {'ok' if ok else 'FAILED'}  {' | '.join(lines)}",
               flush=True)

@@ -211,6 +211,11 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = cfg.threads
+        # global bundle adjustment less often (every 25 % growth instead of 10 %) and with fewer
+        # refinements; one model only (the largest is kept anyway)
+        opts.ba_global_frames_ratio = opts.ba_global_points_ratio = 1.25
+        opts.ba_global_max_refinements = 2
+        opts.multiple_models = False
         if fixed_intrinsics:
             opts.ba_refine_focal_length = False
             opts.ba_refine_principal_point = False

@@ -1,0 +1,105 @@
+"""Benchmark of the PyD-Net prior alone: accuracy on unseen rendered clips, depth ordering on
+real KITTI frames, inference speed and memory.
+
+    python examples/bench_prior.py --weights cvd/models/weights/pydnet_default.safetensors --out runs/bench_prior
+
+Accuracy: per-frame prior depth (``cvd predict``) scored by ``cvd eval`` with one scale per
+sequence, next to a constant-depth baseline under the same alignment, on 60-frame 640x360 clips
+of each scene kind (seeds never used in training: training draws seeds >= 10 000 000).
+KITTI: on how many frames the mean predicted disparity of the bottom fifth exceeds the top fifth's.
+Speed: frames/s of batched inference at 384x224, and how much loading the model and running a
+batch raise the peak resident memory above the idle interpreter (after imports).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cvd.metrics import evaluate
+from cvd.prior import load_prior, predict_depth
+from cvd.result import ResultFolder, read_image
+
+KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "kitti_frames"
+
+
+def cvd(*args):
+    subprocess.run([sys.executable, "-m", "cvd.cli", *map(str, args)], check=True, capture_output=True)
+
+
+def accuracy(weights: Path, out: Path, seeds: list[int]) -> list[dict]:
+    rows = []
+    for scene in ("room", "orbit", "street"):
+        for seed in seeds:
+            gt, pred = out / f"{scene}_{seed}_gt", out / f"{scene}_{seed}_prior"
+            if not ResultFolder(gt).is_complete():
+                cvd("synth", gt, "--scene", scene, "--frames", 60, "--seed", seed, "--overwrite", "--quiet")
+            cvd("predict", gt / "frames", "--out", pred, "--weights", weights, "--overwrite", "--quiet")
+            m = evaluate(pred, gt)
+            preds = [ResultFolder(pred).read_depth(f.name) for f in ResultFolder(pred).read_cameras().frames]
+            gts = [ResultFolder(gt).read_depth(f.name) for f in ResultFolder(gt).read_cameras().frames]
+            g = np.concatenate([x[x > 0] for x in gts])
+            const = float(np.mean(np.abs(np.median(g) - g) / g))
+            rows.append({"scene": scene, "seed": seed, "abs_rel": m["depth"]["sequence"]["abs_rel"],
+                         "delta1": m["depth"]["sequence"]["delta1"], "consistency": m["consistency"]["mean"],
+                         "constant_abs_rel": const, "per_frame_abs_rel": m["depth"]["per_frame"]["abs_rel"]})
+            print(f"{scene:6s} {seed:4d}  AbsRel {rows[-1]['abs_rel']:.3f}  delta1 {rows[-1]['delta1']:.3f}  "
+                  f"consistency {rows[-1]['consistency']:.4f}  constant-depth AbsRel {const:.3f}", flush=True)
+    return rows
+
+
+def kitti_ordering(model) -> dict | None:
+    if not KITTI.is_dir():
+        return None
+    wins, total = 0, 0
+    for path in sorted(KITTI.glob("*.png")):
+        img = read_image(path)
+        h, w = img.shape[:2]
+        small = torch.nn.functional.interpolate(torch.from_numpy(img).permute(2, 0, 1)[None].float(),
+                                                size=(round(h * 384 / w), 384), mode="area")[0].permute(1, 2, 0)
+        disp = 1.0 / predict_depth(model, [small.round().byte().numpy()])[0]
+        fifth = disp.shape[0] // 5
+        wins += disp[-fifth:].mean() > disp[:fifth].mean()
+        total += 1
+    return {"bottom_nearer": int(wins), "frames": total}
+
+
+def speed(model, batch: int = 8, runs: int = 5) -> dict:
+    x = [np.random.default_rng(k).integers(0, 255, (224, 384, 3), dtype=np.uint8) for k in range(batch)]
+    predict_depth(model, x, batch)
+    t0 = time.perf_counter()
+    for _ in range(runs):
+        predict_depth(model, x, batch)
+    fps = batch * runs / (time.perf_counter() - t0)
+    return {"fps_384x224": fps}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", type=Path, required=True)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_prior"))
+    ap.add_argument("--seeds", type=int, nargs="+", default=[41, 42, 43])
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    model, _ = load_prior(args.weights)
+    results = {"speed": speed(model), "idle_rss_mb": base}
+    results["inference_increase_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base
+    print(f"inference {results['speed']['fps_384x224']:.1f} frames/s at 384x224 (batch 8); model + batch raise the "
+          f"peak resident memory by {results['inference_increase_mb']:.0f} MB over the idle interpreter ({base:.0f} MB)")
+    results["kitti"] = kitti_ordering(model)
+    print(f"KITTI: bottom fifth nearer than top fifth on {results['kitti']}")
+    results["accuracy"] = accuracy(args.weights, args.out, args.seeds)
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

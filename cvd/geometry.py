@@ -1,4 +1,4 @@
-"""Pinhole camera geometry: pure, batched torch functions.
+"""Pinhole camera geometry: pure, batched torch functions (plus a numpy helper for intrinsics).
 
 Conventions: OpenCV camera axes (x right, y down, z forward); pixel centres at
 integer coordinates; poses are ``cam_from_world`` (4, 4) matrices; depth is z
@@ -7,6 +7,7 @@ along the optical axis and 0 marks an invalid pixel.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -134,3 +135,10 @@ def rigid_flow(
         & ((z - d_at).abs() <= rel_tol * d_at)
     )
     return flow, z, visible
+
+
+def rescale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) K of an image resized from ``src_size`` to ``dst_size`` (W, H), pixel centres at integers."""
+    sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]
+    A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    return A @ K

@@ -179,9 +179,8 @@ def _gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tu
     H, W = depth.shape
     if (W, H) == (width, height):
         return depth, K
-    sx, sy = width / W, height / H
-    A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
-    return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT), A @ K
+    return (cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST_EXACT),
+            geometry.rescale_intrinsics(K, (W, H), (width, height)))
 
 
 def _match(pred: ResultFolder, gt: ResultFolder) -> _Matched:

@@ -18,10 +18,10 @@ from tqdm import tqdm
 from . import frames as frames_stage
 from .device import select_device
 from .errors import CvdError
+from .geometry import rescale_intrinsics
 from .models.pydnet import PyDNet
 from .models.weights import DEFAULT_WEIGHTS, load_into
 from .result import Cameras, FrameCamera, ResultFolder
-from .sfm import rescale_intrinsics
 from .synth.camera import intrinsics_from_fov
 
 

@@ -32,6 +32,7 @@ import numpy as np
 from .cache import StageDir, fingerprint
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .frames import Frames
+from .geometry import rescale_intrinsics
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
 
 MAPPERS = ("incremental", "global")
@@ -146,13 +147,6 @@ def _camera_to_opencv(camera) -> tuple[np.ndarray, np.ndarray]:
     else:
         raise CvdError(f"camera model {model} is not supported for undistortion", hint="use --camera-model SIMPLE_RADIAL")
     return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]]), dist
-
-
-def rescale_intrinsics(K: np.ndarray, src_size, dst_size) -> np.ndarray:
-    """K for an image resized from ``src_size`` (W, H) to ``dst_size`` (pixel centres at integers)."""
-    sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]
-    A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
-    return A @ K
 
 
 def _quat_from_matrix(R: np.ndarray) -> np.ndarray:

@@ -14,6 +14,8 @@ from pathlib import Path
 
 from .result import read_json, write_json_atomic
 
+STAGES = ("frames", "sfm", "pairs", "flow", "prior", "finetune", "export")  # in pipeline order
+
 
 def fingerprint(*parts) -> str:
     """Short stable hash of JSON-able parts (dataclasses are expanded)."""

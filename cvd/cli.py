@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .cache import STAGES
 from .errors import EXIT_USAGE, CvdError
 
 
@@ -77,37 +78,64 @@ def _cmd_predict(args) -> int:
     from .frames import FramesConfig
     from .prior import PriorConfig, run_predict
 
-    cfg = PriorConfig(weights=args.weights, batch_size=args.batch_size, device=args.device, threads=args.threads)
+    cfg = PriorConfig(weights=args.weights, batch_size=args.batch_size)
     frames_cfg = FramesConfig(fps=args.fps, max_frames=args.max_frames, depth_long_side=args.depth_long_side,
                               min_frames=1)
     result = run_predict(args.input, args.out, cfg, frames_cfg, intrinsics=args.intrinsics, hfov=args.hfov,
-                         overwrite=args.overwrite, progress=not args.quiet)
+                         device=args.device, threads=args.threads, overwrite=args.overwrite, progress=not args.quiet)
     print(f"wrote per-frame prior depth for {len(result.read_cameras().frames)} frames to {result.root}")
     return 0
 
 
-def _cmd_process(args) -> int:
-    from .flow import FlowConfig
-    from .frames import FramesConfig
-    from .pairs import PairsConfig
-    from .pipeline import ProcessConfig, process
-    from .sfm import SfmConfig
+# CLI option -> (config section, field); None means a top-level ProcessConfig field.
+PROCESS_OPTIONS = {
+    "fps": ("frames", "fps"), "max_frames": ("frames", "max_frames"), "start": ("frames", "start"),
+    "end": ("frames", "end"), "sfm_long_side": ("frames", "sfm_long_side"),
+    "depth_long_side": ("frames", "depth_long_side"),
+    "camera_model": ("sfm", "camera_model"), "intrinsics": ("sfm", "intrinsics"), "mapper": ("sfm", "mapper"),
+    "matching": ("sfm", "matching"), "mask_dir": ("sfm", "mask_dir"),
+    "max_gap": ("pairs", "max_gap"), "flow_method": ("flow", "method"), "dis_preset": ("flow", "dis_preset"),
+    "weights": ("prior", "weights"),
+    "epochs": ("finetune", "epochs"), "lr": ("finetune", "lr"), "resolution": ("finetune", "resolution"),
+    "warm_start_steps": ("finetune", "warm_start_steps"),
+    "max_depth": ("export", "max_depth"), "voxel_size": ("export", "voxel_size"),
+    "device": (None, "device"), "threads": (None, "threads"),
+}
 
-    config = ProcessConfig(
-        frames=FramesConfig(fps=args.fps, max_frames=args.max_frames, start=args.start, end=args.end,
-                            sfm_long_side=args.sfm_long_side, depth_long_side=args.depth_long_side),
-        sfm=SfmConfig(camera_model=args.camera_model, intrinsics=args.intrinsics, mapper=args.mapper,
-                      matching=args.matching, mask_dir=args.mask_dir),
-        pairs=PairsConfig(max_gap=args.max_gap),
-        flow=FlowConfig(method=args.flow_method, dis_preset=args.dis_preset),
-    )
+
+def _cmd_process(args) -> int:
+    from .pipeline import load_preset, process
+
+    config = load_preset(args.preset)
+    for option, (section, name) in PROCESS_OPTIONS.items():
+        value = getattr(args, option)
+        if value is not None:
+            setattr(getattr(config, section) if section else config, name, value)
     result = process(args.input, args.out, config, stop_after=args.stop_after, overwrite=args.overwrite,
                      resume=args.resume, progress=not args.quiet)
-    r = result.report
-    print(f"stopped after '{r['stopped_after']}' stage; results in {result.out}")
-    for stage, seconds in r["seconds"].items():
-        print(f"  {stage:8s} {seconds:8.1f} s  {r['stages'].get(stage, {})}")
+    print(summary_text(result.report, result.out))
     return 0
+
+
+def summary_text(r: dict, out: Path) -> str:
+    """The one-screen summary printed at the end of ``cvd process``."""
+    st = r["stages"]
+    lines = [f"cvd process: {r['status']}" + (f" (stopped after '{r['stopped_after']}')" if r["stopped_after"] else "")
+             + f" in {r['total_seconds']:.1f} s"]
+    if "sfm" in st:
+        lines.append(f"  frames      {st['frames']['frames']} at {st['frames']['depth_size'][0]}x{st['frames']['depth_size'][1]}, "
+                     f"registered {st['sfm']['registered']}, sparse points {st['sfm']['points']}")
+    if "finetune" in st:
+        ft = st["finetune"]
+        lines.append(f"  pairs       {ft['pairs']} used, {ft['pairs_dropped']} dropped (too little valid flow)")
+        lines.append(f"  loss        {ft['initial']['total']:.4f} (prior) -> {ft['final']['total']:.4f} "
+                     f"(spatial {ft['initial']['spatial']:.3f} -> {ft['final']['spatial']:.3f} px, "
+                     f"disparity {ft['initial']['disparity']:.3f} -> {ft['final']['disparity']:.3f})")
+    lines.append("  seconds     " + ", ".join(f"{k} {v:.1f}" for k, v in r["seconds"].items())
+                 + f"; peak memory {max(r['peak_rss_mb'].values()):.0f} MB")
+    files = r.get("outputs", {"frames": "frames/", "cameras": "cameras.json"})
+    lines.append(f"  results     {out}/: " + ", ".join(files.values()) + ", report.json")
+    return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -175,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=None, help="resample the clip to this frame rate")
     p.add_argument("--max-frames", type=int, default=None, help="keep at most N frames, uniformly spaced")
     p.add_argument("--depth-long-side", type=int, default=384, help="long side of the depth maps (default: 384)")
-    p.add_argument("--batch-size", type=int, default=8, help="frames per forward pass (default: 8)")
+    p.add_argument("--batch-size", type=int, default=2, help="frames per forward pass (default: 2)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="torch device (default: auto)")
     p.add_argument("--threads", type=int, default=0, help="CPU threads for torch, 0 = all (default: 0)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
@@ -183,42 +211,60 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_predict)
 
     p = sub.add_parser("process", help="consistent depth for a video or image folder",
-                       description="Run the pipeline on a clip: frames -> sfm -> pairs -> flow (-> prior -> "
-                                   "finetune -> export, in a later version). Each stage is cached in OUT/work/ "
-                                   "and skipped on rerun when its inputs and config are unchanged.")
+                       description="Run the pipeline on a clip: frames -> sfm -> pairs -> flow -> prior -> "
+                                   "finetune -> export. Each stage is cached in OUT/work/ and skipped on rerun "
+                                   "when its inputs and config are unchanged. Options override the preset.")
     p.add_argument("input", type=Path, help="video file (mp4, mov, avi, mkv, webm) or folder of jpg/png images")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--stop-after", choices=["frames", "sfm", "pairs", "flow"], default=None,
-                   help="last stage to run (required until the later stages land)")
+    p.add_argument("--preset", default="default", metavar="NAME|FILE",
+                   help="settings preset: a name in pipelines/ (default, paper) or a .toml file (default: default)")
+    p.add_argument("--stop-after", choices=list(STAGES), default=None, help="last stage to run (default: all)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
-    p.add_argument("--resume", action="store_true", help="reuse the cached stages of an existing --out")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse the cached stages of an existing --out and continue an interrupted fine-tuning")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
+                   help="where the networks run; auto = CUDA when present (default: preset, auto)")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch, 0 = all (default: preset, 0)")
     g = p.add_argument_group("frames")
     g.add_argument("--fps", type=float, default=None, help="resample the clip to this frame rate")
     g.add_argument("--max-frames", type=int, default=None, help="keep at most N frames, uniformly spaced "
                    "(default: all of a clip of up to 300 frames, else 300)")
     g.add_argument("--start", type=float, default=None, help="first second of the clip to use")
     g.add_argument("--end", type=float, default=None, help="last second of the clip to use")
-    g.add_argument("--sfm-long-side", type=int, default=1024, help="long side of SfM images, never upscaled (default: 1024)")
-    g.add_argument("--depth-long-side", type=int, default=384, help="long side of depth maps, a multiple of 64 (default: 384)")
+    g.add_argument("--sfm-long-side", type=int, default=None, help="long side of SfM images, never upscaled (default: 1024)")
+    g.add_argument("--depth-long-side", type=int, default=None, help="long side of depth maps, a multiple of 64 (default: 384)")
     g = p.add_argument_group("structure from motion")
-    g.add_argument("--camera-model", default="SIMPLE_RADIAL",
+    g.add_argument("--camera-model", default=None,
                    choices=["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
                    help="COLMAP camera model of the one shared camera (default: SIMPLE_RADIAL)")
     g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
                    help="known pinhole intrinsics in input-frame pixels; kept fixed")
-    g.add_argument("--mapper", choices=["incremental", "global"], default="incremental",
+    g.add_argument("--mapper", choices=["incremental", "global"], default=None,
                    help="COLMAP mapper; the other one is tried when too few frames register (default: incremental)")
-    g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default="auto",
+    g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default=None,
                    help="feature matching: all pairs, or a sliding window plus gaps 2^k; auto = exhaustive "
                         "up to 64 frames (default: auto)")
     g.add_argument("--mask-dir", type=Path, default=None,
                    help="masks named like the frames (black = ignore, e.g. moving people)")
     g = p.add_argument_group("pairs and flow")
     g.add_argument("--max-gap", type=int, default=None, help="largest frame gap of a pair (default: clip length)")
-    g.add_argument("--flow-method", choices=["dis", "deepflow", "farneback"], default="dis",
+    g.add_argument("--flow-method", choices=["dis", "deepflow", "farneback"], default=None,
                    help="optical flow (default: dis)")
-    g.add_argument("--dis-preset", choices=["ultrafast", "fast", "medium"], default="medium",
+    g.add_argument("--dis-preset", choices=["ultrafast", "fast", "medium"], default=None,
                    help="DIS preset (default: medium)")
+    g = p.add_argument_group("prior and fine-tuning")
+    g.add_argument("--weights", type=Path, default=None, help="PyD-Net weights (default: the ones shipped with cvd)")
+    g.add_argument("--epochs", type=int, default=None, help="geometric fine-tuning epochs over all pairs (default: preset)")
+    g.add_argument("--lr", type=float, default=None, help="fine-tuning learning rate (default: preset)")
+    g.add_argument("--resolution", type=float, default=None,
+                   help="fine-tuning resolution as a fraction of the depth resolution (default: preset)")
+    g.add_argument("--warm-start-steps", type=int, default=None,
+                   help="steps fitting flow-triangulated depth before the epochs, 0 = off (default: preset)")
+    g = p.add_argument_group("export")
+    g.add_argument("--max-depth", type=float, default=None,
+                   help="leave points farther than this out of the point cloud (SfM units; default: 95th percentile)")
+    g.add_argument("--voxel-size", type=float, default=None,
+                   help="point-cloud voxel size (SfM units; default: median depth / 256)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_process)
     return parser
@@ -239,7 +285,10 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"hint: {exc.hint or f'see cvd {args.command} --help'}\n")
         return exc.code
     except KeyboardInterrupt:
-        sys.stderr.write("cvd: interrupted\n")
+        if args.debug:
+            raise
+        sys.stderr.write("cvd: interrupted\nhint: finished stages and fine-tuning checkpoints are kept in OUT/work; "
+                         "rerun the same command with --resume to continue\n")
         return 130
     except Exception as exc:  # an unexpected failure: short message unless --debug
         if args.debug:

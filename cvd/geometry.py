@@ -142,3 +142,34 @@ def rescale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple
     sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]
     A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
     return A @ K
+
+
+def triangulate_flow(
+    flow_ij: torch.Tensor, K_i: torch.Tensor, K_j: torch.Tensor, j_from_i: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth in camera i of every pixel from its flow correspondence in camera j.
+
+    Least-squares depth d along the ray of x such that K_j (d R K_i^-1 x + t)
+    projects onto x + flow_ij(x), and the parallax angle between the two rays.
+
+    Args:
+        flow_ij: (B, H, W, 2); K_i, K_j: (B, 3, 3); j_from_i: (B, 4, 4).
+    Returns:
+        depth: (B, H, W) (<= 0 where the geometry is degenerate); parallax: (B, H, W) degrees.
+    """
+    B, H, W = flow_ij.shape[:3]
+    grid = pixel_grid(H, W, flow_ij.device, flow_ij.dtype)
+    ones = torch.ones_like(grid[..., :1])
+    rays = torch.cat([grid, ones], -1).reshape(1, -1, 3) @ torch.linalg.inv(K_i).transpose(1, 2)  # (B, N, 3)
+    rays_j = rays @ j_from_i[:, :3, :3].transpose(1, 2)
+    a = rays_j @ K_j.transpose(1, 2)
+    b = (K_j @ j_from_i[:, :3, 3:])[:, None, :, 0]  # (B, 1, 3)
+    target = (grid + flow_ij).reshape(B, -1, 2)
+    u, v = target[..., 0], target[..., 1]
+    A1, B1 = a[..., 0] - u * a[..., 2], u * b[..., 2] - b[..., 0]
+    A2, B2 = a[..., 1] - v * a[..., 2], v * b[..., 2] - b[..., 1]
+    depth = (A1 * B1 + A2 * B2) / (A1**2 + A2**2).clamp_min(1e-12)
+    point_j = depth[..., None] * rays_j + j_from_i[:, None, :3, 3]
+    cos = F.cosine_similarity(rays_j, point_j, dim=-1).clamp(-1, 1)
+    parallax = torch.rad2deg(torch.acos(cos))
+    return depth.reshape(B, H, W), parallax.reshape(B, H, W)

@@ -1,30 +1,104 @@
-"""``cvd process``: run the stages in order, each cached in ``OUT/work/<stage>``."""
+"""``cvd process``: run the stages in order, each cached in ``OUT/work/<stage>``.
+
+The whole configuration is one :class:`ProcessConfig`; presets are TOML files in
+``pipelines/`` with one table per stage (``[frames]``, ``[sfm]``, ... ``[export]``)
+plus top-level ``device`` and ``threads``.
+"""
 
 from __future__ import annotations
 
 import resource
 import shutil
+import sys
 import time
+import types
+import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from . import flow, frames, pairs, sfm
-from .cache import fingerprint
+from . import export, finetune, flow, frames, pairs, prior, sfm
+from .cache import STAGES, fingerprint
+from .device import select_device
 from .errors import CvdError
-from .result import ResultFolder
+from .result import ResultFolder, read_image
 
-STAGES = ("frames", "sfm", "pairs", "flow", "prior", "finetune", "export")
-AVAILABLE = ("frames", "sfm", "pairs", "flow")
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "pipelines"
+MIN_FRAMES = 8
 
 
 @dataclass
 class ProcessConfig:
-    """Every stage's config, in one place."""
+    """Every stage's config, in one place; device: auto | cpu | cuda; threads: 0 = all cores."""
 
-    frames: frames.FramesConfig = field(default_factory=frames.FramesConfig)
+    frames: frames.FramesConfig = field(default_factory=lambda: frames.FramesConfig(min_frames=MIN_FRAMES))
     sfm: sfm.SfmConfig = field(default_factory=sfm.SfmConfig)
     pairs: pairs.PairsConfig = field(default_factory=pairs.PairsConfig)
     flow: flow.FlowConfig = field(default_factory=flow.FlowConfig)
+    prior: prior.PriorConfig = field(default_factory=prior.PriorConfig)
+    finetune: finetune.FinetuneConfig = field(default_factory=finetune.FinetuneConfig)
+    export: export.ExportConfig = field(default_factory=export.ExportConfig)
+    device: str = "auto"
+    threads: int = 0
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def _convert(value, annotation, where: str):
+    """Coerce a TOML value to a dataclass field's annotated type (Path, tuple, optional)."""
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return _convert(value, inner[0], where) if inner else value
+    if annotation is Path:
+        return Path(value)
+    if origin is tuple:
+        return tuple(value)
+    if annotation is float and isinstance(value, int):
+        return float(value)
+    if annotation in (int, float, str, bool) and not isinstance(value, annotation):
+        raise CvdError(f"{where} must be {annotation.__name__}, got {value!r}", hint="fix the preset file")
+    return value
+
+
+def apply_settings(config: ProcessConfig, settings: dict, source: str) -> ProcessConfig:
+    """Set fields of ``config`` from a nested dict (a parsed preset); unknown keys are errors."""
+    top = typing.get_type_hints(ProcessConfig)
+    for name, value in settings.items():
+        if name not in top:
+            raise CvdError(f"{source}: unknown setting {name!r}", hint=f"known: {', '.join(top)}")
+        if isinstance(value, dict):
+            section = getattr(config, name)
+            hints = typing.get_type_hints(type(section))
+            for key, v in value.items():
+                if key not in hints:
+                    raise CvdError(f"{source}: unknown setting {name}.{key}",
+                                   hint=f"known in [{name}]: {', '.join(hints)}")
+                setattr(section, key, _convert(v, hints[key], f"{name}.{key}"))
+        else:
+            setattr(config, name, _convert(value, top[name], name))
+    return config
+
+
+def load_preset(name_or_path: str | Path) -> ProcessConfig:
+    """A ProcessConfig from a preset name in ``pipelines/`` (e.g. "default", "paper") or a TOML path."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = PRESET_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        raise CvdError(f"preset not found: {name_or_path}", hint=f"use one of {', '.join(preset_names())} or a .toml file")
+    try:
+        settings = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise CvdError(f"cannot parse preset {path}: {exc}", hint="fix the TOML syntax")
+    return apply_settings(ProcessConfig(), settings, str(path))
 
 
 @dataclass
@@ -39,14 +113,15 @@ def _peak_rss_mb() -> float:
 
 def process(input_path, out, config: ProcessConfig | None = None, stop_after: str | None = None,
             overwrite: bool = False, resume: bool = False, progress: bool = True) -> Result:
-    """Run the pipeline on a video file or image folder; results go to ``out``."""
+    """Run the pipeline on a video file or image folder; results go to ``out``.
+
+    ``stop_after`` ends after that stage (the report then says "partial");
+    stages whose inputs and config are unchanged are reused from ``out/work``.
+    """
     config = config or ProcessConfig()
     input_path, out = Path(input_path), Path(out)
     if stop_after is not None and stop_after not in STAGES:
         raise CvdError(f"unknown stage {stop_after!r}", hint=f"choose one of {', '.join(STAGES)}")
-    if stop_after not in AVAILABLE:
-        raise CvdError("the prior, fine-tuning and export stages are not available in this version",
-                       hint="run with --stop-after flow (or frames, sfm, pairs)")
     if not input_path.exists():
         raise CvdError(f"input not found: {input_path}", hint="pass a video file or a folder of images")
     result = ResultFolder(out)
@@ -58,6 +133,8 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
     result.report_path.unlink(missing_ok=True)  # the folder is unfinished until the new report is written
     work = out / "work"
     times, summaries, peak = {}, {}, {}
+    last = stop_after or STAGES[-1]
+    wanted = lambda stage: STAGES.index(stage) <= STAGES.index(last)
 
     def timed(name, fn):
         t0 = time.perf_counter()
@@ -66,25 +143,50 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         peak[name] = round(_peak_rss_mb(), 1)
         return value
 
+    t_start = time.perf_counter()
     fr, key = timed("frames", lambda: frames.run(input_path, work, config.frames, progress))
     summaries["frames"] = {"frames": len(fr.frames), "depth_size": fr.depth_size, "sfm_size": fr.sfm_size}
-    if stop_after != "frames":
+    if wanted("sfm"):
         rec, key = timed("sfm", lambda: sfm.run(fr, work, config.sfm, key))
         summaries["sfm"] = rec.summary
         _export_frames_and_cameras(rec, result)
-    if stop_after in ("pairs", "flow"):
+    if wanted("pairs"):
         pair_list, key = timed("pairs", lambda: pairs.run(rec, work, config.pairs, key))
         summaries["pairs"] = {"pairs": len(pair_list), "per_frame": round(len(pair_list) / len(rec.cameras.frames), 2)}
-    if stop_after == "flow":
+    if wanted("flow"):
         store, key = timed("flow", lambda: flow.run(rec, pair_list, work, config.flow, key, progress))
         summaries["flow"] = {"pairs": len(store.pairs)}
+    if wanted("prior"):
+        device = select_device(config.device, config.threads)
+        prior_depth, prior_key = timed("prior", lambda: prior.run(rec, work, config.prior, key, device, progress))
+        summaries["prior"] = prior_depth.summary
+    if wanted("finetune"):
+        tuned, key = timed("finetune", lambda: finetune.run(rec, store, prior_depth, config.prior, work,
+                                                            config.finetune, fingerprint(key, prior_key), device, progress))
+        summaries["finetune"] = tuned.summary
+    if wanted("export"):
+        images = [read_image(rec.image_path(f.name)) for f in rec.cameras.frames]
+        fps = _clip_fps(rec)
+        summaries["export"] = timed("export", lambda: export.run(result, rec.cameras, images, prior_depth.depth,
+                                                                 tuned.depth, config.export, fps, progress))
     report = {
-        "status": "partial", "stopped_after": stop_after, "input": str(input_path),
-        "config": asdict(config), "config_hash": fingerprint(config),
-        "stages": summaries, "seconds": times, "peak_rss_mb": peak,
+        "status": "complete" if last == STAGES[-1] else "partial", "stopped_after": stop_after,
+        "input": str(input_path), "config": asdict(config), "config_hash": fingerprint(config),
+        "stages": summaries, "seconds": times, "total_seconds": round(time.perf_counter() - t_start, 3),
+        "peak_rss_mb": peak,
     }
+    if last == STAGES[-1]:
+        report["outputs"] = {"frames": "frames/", "depth": "depth/", "depth_vis": "depth_vis/", "video": "depth.mp4",
+                             "point_cloud": "pointcloud.ply", "cameras": "cameras.json"}
     result.write_report(report)
     return Result(out, report)
+
+
+def _clip_fps(rec: sfm.Reconstruction) -> float:
+    t = [f.timestamp for f in rec.cameras.frames]
+    if len(t) < 2 or t[-1] <= t[0]:
+        return 10.0
+    return max(1.0, min(60.0, (len(t) - 1) / (t[-1] - t[0])))
 
 
 def _export_frames_and_cameras(rec: sfm.Reconstruction, result: ResultFolder) -> None:

@@ -17,22 +17,26 @@ from tqdm import tqdm
 
 from . import frames as frames_stage
 from .device import select_device
-from .errors import CvdError
+from .cache import StageDir, fingerprint
+from .errors import EXIT_RECONSTRUCTION, CvdError
 from .geometry import rescale_intrinsics
 from .models.pydnet import PyDNet
-from .models.weights import DEFAULT_WEIGHTS, load_into
-from .result import Cameras, FrameCamera, ResultFolder
+from .models.weights import DEFAULT_WEIGHTS, load_into, state_checksum
+from .result import Cameras, FrameCamera, ResultFolder, read_image, read_json
+from .sfm import Reconstruction
 from .synth.camera import intrinsics_from_fov
 
 
 @dataclass
 class PriorConfig:
-    """weights: a PyD-Net checkpoint (None: the weights shipped with cvd)."""
+    """weights: a PyD-Net checkpoint (None: the weights shipped with cvd);
+    batch_size: frames per forward pass (2 keeps inference under ~100 MB at
+    384x224 and is as fast per frame as 8 on a CPU); min_points: sparse points a
+    frame needs for its own scale estimate."""
 
     weights: Path | None = None
-    batch_size: int = 8
-    device: str = "auto"
-    threads: int = 0
+    batch_size: int = 2
+    min_points: int = 10
 
 
 def load_prior(weights: Path | None = None, device: torch.device | str = "cpu") -> tuple[PyDNet, dict]:
@@ -58,7 +62,7 @@ def predict_depth(model: PyDNet, images: list[np.ndarray], batch_size: int = 8) 
 
 def run_predict(input_path: Path, out: Path, cfg: PriorConfig, frames_cfg: frames_stage.FramesConfig,
                 intrinsics: tuple[float, float, float, float] | None = None, hfov: float = 60.0,
-                overwrite: bool = False, progress: bool = True) -> ResultFolder:
+                device: str = "auto", threads: int = 0, overwrite: bool = False, progress: bool = True) -> ResultFolder:
     """``cvd predict``: the prior alone on every frame, written as a result folder.
 
     K comes from ``intrinsics`` (input pixels) or a horizontal field of view ``hfov``;
@@ -68,8 +72,7 @@ def run_predict(input_path: Path, out: Path, cfg: PriorConfig, frames_cfg: frame
     result = ResultFolder(out)
     if result.is_complete() and not overwrite:
         raise CvdError(f"{out} already holds a complete result", hint="pass --overwrite to replace it")
-    device = select_device(cfg.device, cfg.threads)
-    model, meta = load_prior(cfg.weights, device)
+    model, meta = load_prior(cfg.weights, select_device(device, threads))
     t0 = time.perf_counter()
     fr, _ = frames_stage.run(input_path, out / "work", frames_cfg, progress)
     result.report_path.unlink(missing_ok=True)
@@ -91,6 +94,78 @@ def run_predict(input_path: Path, out: Path, cfg: PriorConfig, frames_cfg: frame
         cams.append(FrameCamera(f.name, f.source_index, f.timestamp, K, np.eye(4), registered=False))
     result.write_cameras(Cameras(W, H, "sfm", cams))
     result.write_report({"status": "complete", "command": "predict", "input": str(input_path),
-                         "config": {k: str(v) for k, v in asdict(cfg).items()}, "weights": meta,
+                         "config": {k: str(v) for k, v in asdict(cfg).items()}, "device": device, "weights": meta,
                          "frames": len(cams), "seconds": round(time.perf_counter() - t0, 3)})
     return result
+
+
+@dataclass
+class PriorDepth:
+    """What the prior stage wrote: (N, H, W) depth in SfM units (network output x ``scale``)."""
+
+    depth: np.ndarray
+    scale: float
+    summary: dict
+
+    @classmethod
+    def load(cls, root: Path) -> "PriorDepth":
+        summary = read_json(root / "stage.json", "stage record")["summary"]
+        return cls(np.load(root / "depth.npy"), summary["scale"], summary)
+
+
+def sparse_depth_samples(rec: Reconstruction, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (M, 2) and depths (M,) of the sparse points frame k sees, inside its image."""
+    f = rec.cameras.frames[k]
+    p = rec.xyz[rec.points_seen_by(k)] @ f.cam_from_world[:3, :3].T + f.cam_from_world[:3, 3]
+    z = p[:, 2]
+    uv = (p @ f.K.T)[:, :2] / np.where(z > 1e-6, z, 1.0)[:, None]
+    W, H = rec.cameras.width, rec.cameras.height
+    ok = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+    return uv[ok], z[ok]
+
+
+def sfm_scale(depth: np.ndarray, rec: Reconstruction, min_points: int) -> tuple[float, np.ndarray]:
+    """One scale for the whole clip taking network depth to SfM units.
+
+    Each frame's scale is the median ratio SfM depth / network depth over the
+    sparse points it sees (NaN with fewer than ``min_points``); the clip's scale
+    is the median over frames. Returns (scale, per-frame scales)."""
+    per_frame = np.full(len(depth), np.nan)
+    for k, d in enumerate(depth):
+        uv, z = sparse_depth_samples(rec, k)
+        if len(z) >= min_points:
+            at = d[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]
+            per_frame[k] = np.median(z / at)
+    if np.isfinite(per_frame).sum() == 0:
+        raise CvdError("no frame sees enough sparse points to align the prior's scale",
+                       hint="the reconstruction is too sparse; try a clip with more texture", code=EXIT_RECONSTRUCTION)
+    return float(np.nanmedian(per_frame)), per_frame
+
+
+def run(rec: Reconstruction, work: Path, cfg: PriorConfig, upstream_key: str, device: torch.device,
+        progress: bool = True) -> tuple[PriorDepth, str]:
+    """Run (or reuse) the prior stage: depth for every frame, scaled to SfM units.
+
+    The reconstruction keeps its units (median sparse-point depth 1); the
+    network's output is multiplied by one clip-wide scale (see :func:`sfm_scale`).
+    """
+    model, meta = load_prior(cfg.weights, device)
+    stage = StageDir(work, "prior")
+    weights_sha = state_checksum(model.state_dict())
+    key = fingerprint("prior", cfg.batch_size, cfg.min_points, weights_sha, upstream_key)
+    if stage.is_done(key):
+        return PriorDepth.load(stage.path), key
+    root = stage.begin()
+    names = [f.name for f in rec.cameras.frames]
+    depth = []
+    for k in tqdm(range(0, len(names), cfg.batch_size), desc="prior", unit="batch", disable=not progress):
+        rgb = [read_image(rec.image_path(n)) for n in names[k:k + cfg.batch_size]]
+        depth.extend(predict_depth(model, rgb, cfg.batch_size))
+    depth = np.stack(depth).astype(np.float32)
+    scale, per_frame = sfm_scale(depth, rec, cfg.min_points)
+    np.save(root / "depth.npy", depth * scale)
+    spread = np.nanstd(np.log(per_frame)) if np.isfinite(per_frame).sum() > 1 else 0.0
+    stage.finish(key, {"scale": scale, "frames_with_scale": int(np.isfinite(per_frame).sum()),
+                       "per_frame_scale_log_std": float(spread), "weights": str(cfg.weights or DEFAULT_WEIGHTS),
+                       "weights_sha256": weights_sha})
+    return PriorDepth.load(root), key

@@ -48,7 +48,8 @@ def test_bad_inputs_give_exit_2_without_traceback(tmp_path):
     assert_clean_error(run_cvd("synth", tmp_path / "x", "--scene", "moon"), words="invalid choice")
     assert_clean_error(run_cvd("synth", bad), words="exists")
     assert_clean_error(run_cvd("process", tmp_path / "clip.mp4"), words="--out")
-    assert_clean_error(run_cvd("process", tmp_path / "clip.mp4", "--out", tmp_path / "o"), words="not available")
+    assert_clean_error(run_cvd("process", tmp_path / "clip.mp4", "--out", tmp_path / "o", "--preset", "fast?"),
+                       words="preset not found")
     assert_clean_error(run_cvd("process", tmp_path / "clip.mp4", "--out", tmp_path / "o", "--stop-after", "flow"),
                        words="input not found")
     assert_clean_error(run_cvd("process", bad, "--out", tmp_path / "o", "--stop-after", "flow", "--intrinsics", "1,2"),

@@ -119,8 +119,8 @@ def test_process_bad_inputs(tmp_path, room_run):
     gt, result = room_run
     with pytest.raises(CvdError, match="input not found"):
         process(tmp_path / "nothing.mp4", tmp_path / "o", stop_after="flow")
-    with pytest.raises(CvdError, match="not available"):
-        process(gt.frames_dir, tmp_path / "o")
+    with pytest.raises(CvdError, match="unknown stage"):
+        process(gt.frames_dir, tmp_path / "o", stop_after="mesh")
     with pytest.raises(CvdError, match="mask folder not found"):
         cfg = ProcessConfig()
         cfg.sfm.mask_dir = tmp_path / "no_masks"

@@ -1,0 +1,388 @@
+"""Stage 6: test-time fine-tuning of the prior on one clip (Consistent Video Depth).
+
+Depth is ``scale * disparity_to_depth(net(image))`` in SfM units, so the
+sigmoid bounds it to [0.1, 100] x scale. Two phases:
+
+1. Warm start (optional): every pixel is triangulated from its flow in each of
+   its pairs with the SfM poses; the per-pixel median over pairs with enough
+   parallax is the target where enough pairs agree, the scaled prior elsewhere.
+   The network is fitted to that target with an L1 loss on log depth.
+2. Geometric epochs over the pairs: spatial + lambda * disparity loss in both
+   directions (:func:`cvd.losses.geometric_pair_losses`), optionally with a
+   sparse-point anchor and an edge-aware smoothness term.
+
+Pairs whose flow is mostly invalid are dropped; gradients are clipped; a
+non-finite loss or one far above the starting loss stops the run with a clear
+message instead of writing broken depth. Each epoch is checkpointed and a rerun
+with the same inputs continues from the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from .cache import StageDir, fingerprint
+from .errors import EXIT_RECONSTRUCTION, CvdError
+from .flow import FlowStore
+from .geometry import rescale_intrinsics, sample, triangulate_flow
+from .losses import geometric_pair_losses
+from .models.pydnet import disparity_to_depth
+from .models.weights import save_weights
+from .prior import PriorConfig, PriorDepth, load_prior, sparse_depth_samples
+from .result import read_image, read_json
+from .sfm import Reconstruction
+
+TRAINABLE = ("all", "decoders")
+
+
+@dataclass
+class FinetuneConfig:
+    """epochs: passes over all kept pairs (0: warm start only); pairs_per_batch:
+    pairs per optimiser step (their frames share one forward pass); resolution:
+    working size as a fraction of the depth resolution; train: "all" or
+    "decoders" (encoder frozen); lambda_disparity: weight of the disparity loss;
+    robust_px: scale of the robust penalty in pixels (0: plain losses, as in
+    the paper); min_valid_fraction: pairs with less valid flow are dropped;
+    warm_start_steps: steps fitting the triangulated depth before the epochs
+    (0: start from the prior); warm_start_batch: frames per warm-start step;
+    min_parallax_deg / min_views / max_spread: which triangulated pixels are
+    trusted (parallax per pair, pairs per pixel, spread of their depths around
+    the median); prior_weight: warm-start weight of prior pixels;
+    anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
+    smoothness_weight: edge-aware smoothness of disparity (0: off);
+    grad_clip: gradient-norm limit (0: off); diverge_factor: stop when an epoch's loss
+    exceeds this times the starting loss."""
+
+    epochs: int = 2
+    lr: float = 4e-4
+    pairs_per_batch: int = 4
+    resolution: float = 1.0
+    train: str = "all"
+    lambda_disparity: float = 0.1
+    robust_px: float = 2.0
+    min_valid_fraction: float = 0.1
+    warm_start_steps: int = 300
+    warm_start_batch: int = 4
+    min_parallax_deg: float = 0.3
+    min_views: int = 2
+    max_spread: float = 0.1
+    prior_weight: float = 0.1
+    anchor_weight: float = 0.0
+    smoothness_weight: float = 0.0
+    grad_clip: float = 1.0
+    diverge_factor: float = 10.0
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.train not in TRAINABLE:
+            raise CvdError(f"finetune.train must be one of {', '.join(TRAINABLE)}, got {self.train!r}")
+        if not 0.1 <= self.resolution <= 1.0:
+            raise CvdError(f"finetune.resolution must be in [0.1, 1], got {self.resolution}")
+        if self.epochs < 0 or self.warm_start_steps < 0 or self.pairs_per_batch < 1 or self.warm_start_batch < 1:
+            raise CvdError("finetune.epochs and warm_start_steps must be >= 0, batch sizes >= 1")
+
+
+@dataclass
+class FinetuneResult:
+    """(N, H, W) fine-tuned depth at depth resolution, in SfM units, and the stage summary."""
+
+    depth: np.ndarray
+    summary: dict
+
+    @classmethod
+    def load(cls, root: Path) -> "FinetuneResult":
+        summary = read_json(root / "stage.json", "stage record")["summary"]
+        return cls(np.load(root / "depth.npy"), summary)
+
+
+class ClipTensors:
+    """Everything fine-tuning reads, at working resolution, as tensors on ``device``."""
+
+    def __init__(self, rec: Reconstruction, store: FlowStore, prior: PriorDepth, cfg: FinetuneConfig, device):
+        cams = rec.cameras
+        W0, H0 = cams.width, cams.height
+        self.size = (max(8, round(W0 * cfg.resolution)), max(8, round(H0 * cfg.resolution)))
+        W, H = self.size
+        self.device = device
+        imgs = [cv2.resize(read_image(rec.image_path(f.name)), self.size, interpolation=cv2.INTER_AREA)
+                for f in cams.frames]
+        self.images = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float().div(255).to(device)
+        self.K = torch.tensor(np.stack([rescale_intrinsics(f.K, (W0, H0), self.size) for f in cams.frames]),
+                              dtype=torch.float32, device=device)
+        self.poses = torch.tensor(cams.poses(), dtype=torch.float32, device=device)
+        self.prior = torch.from_numpy(np.stack([cv2.resize(d, self.size, interpolation=cv2.INTER_AREA)
+                                                for d in prior.depth])).to(device)
+        sx, sy = W / W0, H / H0
+        self.pairs, self.dropped = [], []
+        flows, masks = [], []
+        for i, j in store.pairs:
+            if min(store.valid_fraction[(i, j)]) < cfg.min_valid_fraction:
+                self.dropped.append((i, j))
+                continue
+            pf = store.load(i, j)
+            for f, m in ((pf.flow_ij, pf.mask_ij), (pf.flow_ji, pf.mask_ji)):
+                f = cv2.resize(f, self.size, interpolation=cv2.INTER_AREA) * np.float32([sx, sy])
+                m = cv2.resize(m.astype(np.float32), self.size, interpolation=cv2.INTER_AREA) > 0.999
+                flows.append(torch.from_numpy(f).half())
+                masks.append(torch.from_numpy(m))
+            self.pairs.append((i, j))
+        if not self.pairs:
+            raise CvdError("no frame pair has enough valid optical flow to fine-tune on",
+                           hint="the clip has too little overlap between frames or too much motion blur",
+                           code=EXIT_RECONSTRUCTION)
+        self.flows = torch.stack(flows).to(device)  # (2P, H, W, 2): pair p is i->j at 2p, j->i at 2p+1
+        self.masks = torch.stack(masks).to(device)
+        self.sparse = []
+        for k in range(len(cams.frames)):
+            uv, z = sparse_depth_samples(rec, k)
+            uv = uv * np.float32([sx, sy]) + np.float32([0.5 * sx - 0.5, 0.5 * sy - 0.5])
+            self.sparse.append((torch.tensor(uv, dtype=torch.float32, device=device),
+                                torch.tensor(z, dtype=torch.float32, device=device)))
+
+    def pair_batch(self, pair_ids: list[int]) -> dict:
+        """Both directions of the given pairs: index tensors into the frames and (2P, ...) flow/masks."""
+        rows = torch.tensor([2 * p + d for p in pair_ids for d in (0, 1)], device=self.device)
+        src = [self.pairs[p][d] for p in pair_ids for d in (0, 1)]
+        dst = [self.pairs[p][1 - d] for p in pair_ids for d in (0, 1)]
+        return {"src": src, "dst": dst, "flow": self.flows[rows].float(), "mask": self.masks[rows]}
+
+
+def _depth(model, images: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B, 3, H, W) -> (B, H, W) depth in SfM units."""
+    return scale * disparity_to_depth(model.predict_disparity(images))[:, 0]
+
+
+def pair_losses(depth: torch.Tensor, index: dict, batch: dict, clip: ClipTensors, cfg: FinetuneConfig):
+    """Mean spatial and disparity loss of a pair batch; ``depth`` holds the frames in ``index``."""
+    src = torch.tensor([index[k] for k in batch["src"]], device=depth.device)
+    dst = torch.tensor([index[k] for k in batch["dst"]], device=depth.device)
+    gs = torch.tensor(batch["src"], device=depth.device)
+    gd = torch.tensor(batch["dst"], device=depth.device)
+    dst_from_src = clip.poses[gd] @ torch.linalg.inv(clip.poses[gs])
+    spatial, disparity, _ = geometric_pair_losses(depth[src], depth[dst], batch["flow"], batch["mask"],
+                                                  clip.K[gs], clip.K[gd], dst_from_src, cfg.robust_px)
+    return spatial.mean(), disparity.mean()
+
+
+def anchor_loss(depth: torch.Tensor, frames: list[int], clip: ClipTensors) -> torch.Tensor:
+    """Mean |log D(uv) - log z| over the SfM points each frame sees."""
+    terms = []
+    for b, k in enumerate(frames):
+        uv, z = clip.sparse[k]
+        if len(z):
+            d = sample(depth[b:b + 1, None], uv[None, None])[0, 0, 0]
+            terms.append((torch.log(d.clamp_min(1e-3)) - torch.log(z)).abs().mean())
+    return torch.stack(terms).mean() if terms else depth.new_zeros(())
+
+
+def smoothness_loss(depth: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+    """Edge-aware smoothness of mean-normalised disparity: (B, H, W) depth, (B, 3, H, W) images."""
+    disp = 1.0 / depth
+    disp = disp / disp.mean(dim=(1, 2), keepdim=True)
+    dx, dy = (disp[:, :, 1:] - disp[:, :, :-1]).abs(), (disp[:, 1:] - disp[:, :-1]).abs()
+    wx = torch.exp(-(images[..., 1:] - images[..., :-1]).abs().mean(1))
+    wy = torch.exp(-(images[:, :, 1:] - images[:, :, :-1]).abs().mean(1))
+    return (dx * wx).mean() + (dy * wy).mean()
+
+
+@torch.no_grad()
+def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, H, W) per-pixel median depth over a frame's pairs, and the mask of trusted pixels."""
+    N = len(clip.images)
+    estimates: list[list[torch.Tensor]] = [[] for _ in range(N)]
+    for p, (i, j) in enumerate(clip.pairs):
+        for d, (a, b) in enumerate(((i, j), (j, i))):
+            T = (clip.poses[b] @ torch.linalg.inv(clip.poses[a]))[None]
+            depth, parallax = triangulate_flow(clip.flows[2 * p + d][None].float(), clip.K[a][None], clip.K[b][None], T)
+            ok = clip.masks[2 * p + d][None] & (parallax >= cfg.min_parallax_deg) & (depth > 0)
+            estimates[a].append(torch.where(ok, depth, torch.full_like(depth, float("nan")))[0])
+    target = clip.prior.clone()
+    trusted = torch.zeros_like(target, dtype=torch.bool)
+    for k in range(N):
+        if not estimates[k]:
+            continue
+        stack = torch.stack(estimates[k])
+        med = stack.nanmedian(0).values
+        agree = ((stack - med).abs() <= cfg.max_spread * med).sum(0)
+        ok = (agree >= min(cfg.min_views, len(estimates[k]))) & torch.isfinite(med)
+        target[k] = torch.where(ok, med, target[k])
+        trusted[k] = ok
+    return target, trusted
+
+
+def _evaluate(model, clip: ClipTensors, scale: float, cfg: FinetuneConfig) -> dict:
+    """Mean spatial and disparity loss over all kept pairs (no gradients)."""
+    with torch.no_grad():
+        model.eval()
+        depth = torch.cat([_depth(model, clip.images[k:k + 4], scale) for k in range(0, len(clip.images), 4)])
+        model.train()
+        index = {k: k for k in range(len(depth))}
+        sp, di = [], []
+        for start in range(0, len(clip.pairs), 16):
+            s, d = pair_losses(depth, index, clip.pair_batch(list(range(start, min(start + 16, len(clip.pairs))))),
+                               clip, cfg)
+            n = min(16, len(clip.pairs) - start)
+            sp.append(s.item() * n)
+            di.append(d.item() * n)
+    P = len(clip.pairs)
+    spatial, disparity = sum(sp) / P, sum(di) / P
+    return {"spatial": spatial, "disparity": disparity, "total": spatial + cfg.lambda_disparity * disparity}
+
+
+def _save_checkpoint(path: Path, key: str, model, opt, phase: str, done: int, history: list) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(), "phase": phase,
+                "done": done, "history": json.dumps(history)}, tmp)
+    os.replace(tmp, path)
+
+
+def _diverged(message: str) -> CvdError:
+    return CvdError(f"fine-tuning diverged: {message}",
+                    hint="the flow or poses of this clip are unreliable; try the default preset (robust losses), "
+                         "a lower finetune.lr, or fewer large-gap pairs (pairs.max_gap); the work folder is kept",
+                    code=EXIT_RECONSTRUCTION)
+
+
+def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: PriorConfig, work: Path,
+        cfg: FinetuneConfig, upstream_key: str, device: torch.device, progress: bool = True) -> tuple[FinetuneResult, str]:
+    """Run (or reuse, or resume) the fine-tuning stage."""
+    cfg.validate()
+    stage = StageDir(work, "finetune")
+    key = fingerprint("finetune", cfg, upstream_key)
+    if stage.is_done(key):
+        return FinetuneResult.load(stage.path), key
+    ckpt_path = stage.path / "checkpoint.pt"
+    resumed = None
+    if ckpt_path.is_file():
+        try:
+            ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+            resumed = ck if ck.get("key") == key else None
+        except Exception:
+            resumed = None
+    if resumed is None:
+        stage.begin()
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    model, _ = load_prior(prior_cfg.weights, device)
+    model.train()
+    if cfg.train == "decoders":
+        for p in model.encoder.parameters():
+            p.requires_grad_(False)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    clip = ClipTensors(rec, store, prior, cfg, device)
+    scale = prior.scale
+    history: list[dict] = []
+    phase, done = "warm_start", 0
+    if resumed is not None:
+        model.load_state_dict(resumed["model"])
+        opt.load_state_dict(resumed["optimizer"])
+        phase, done, history = resumed["phase"], int(resumed["done"]), json.loads(resumed["history"])
+        rng = np.random.default_rng([cfg.seed, done, len(history)])  # resumed batches differ, deterministically
+    initial = history[0]["losses"] if history else _evaluate(model, clip, scale, cfg)
+    if not history:
+        history.append({"phase": "prior", "losses": initial})
+
+    if phase == "warm_start" and cfg.warm_start_steps > 0:
+        target, trusted = triangulated_targets(clip, cfg)
+        weight = torch.where(trusted, 1.0, cfg.prior_weight)
+        log_target = torch.log(target.clamp_min(1e-3))
+        N = len(clip.images)
+        bar = tqdm(total=cfg.warm_start_steps, initial=done, desc="warm start", unit="step", disable=not progress)
+        while done < cfg.warm_start_steps:
+            frames = rng.choice(N, size=min(cfg.warm_start_batch, N), replace=False)
+            idx = torch.from_numpy(frames).to(device)
+            depth = _depth(model, clip.images[idx], scale)
+            loss = (weight[idx] * (torch.log(depth) - log_target[idx]).abs()).mean()
+            if not torch.isfinite(loss):
+                raise _diverged(f"non-finite warm-start loss at step {done}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            done += 1
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+            bar.update(1)
+            if done % 100 == 0 or done == cfg.warm_start_steps:
+                _save_checkpoint(ckpt_path, key, model, opt, "warm_start", done, history)
+        bar.close()
+        history.append({"phase": "warm_start", "losses": _evaluate(model, clip, scale, cfg),
+                        "triangulated_fraction": float(trusted.float().mean())})
+    if phase == "warm_start":
+        phase, done = "epochs", 0
+        _save_checkpoint(ckpt_path, key, model, opt, phase, done, history)
+
+    P = len(clip.pairs)
+    steps_per_epoch = math.ceil(P / cfg.pairs_per_batch)
+    bar = tqdm(total=cfg.epochs * steps_per_epoch, initial=done * steps_per_epoch, desc="fine-tune", unit="step",
+               disable=not progress)
+    while done < cfg.epochs:
+        order = rng.permutation(P)
+        sums = {"spatial": 0.0, "disparity": 0.0, "anchor": 0.0, "smoothness": 0.0}
+        for s in range(steps_per_epoch):
+            ids = [int(p) for p in order[s * cfg.pairs_per_batch:(s + 1) * cfg.pairs_per_batch]]
+            batch = clip.pair_batch(ids)
+            frames = sorted(set(batch["src"]))
+            index = {k: n for n, k in enumerate(frames)}
+            idx = torch.tensor(frames, device=device)
+            depth = _depth(model, clip.images[idx], scale)
+            spatial, disparity = pair_losses(depth, index, batch, clip, cfg)
+            loss = spatial + cfg.lambda_disparity * disparity
+            terms = {"spatial": spatial, "disparity": disparity}
+            if cfg.anchor_weight > 0:
+                terms["anchor"] = anchor_loss(depth, frames, clip)
+                loss = loss + cfg.anchor_weight * terms["anchor"]
+            if cfg.smoothness_weight > 0:
+                terms["smoothness"] = smoothness_loss(depth, clip.images[idx])
+                loss = loss + cfg.smoothness_weight * terms["smoothness"]
+            if not torch.isfinite(loss):
+                raise _diverged(f"non-finite loss in epoch {done + 1}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            for name, value in terms.items():
+                sums[name] += value.item() / steps_per_epoch
+            bar.set_postfix(spatial=f"{spatial.item():.3f}", disparity=f"{disparity.item():.3f}")
+            bar.update(1)
+        done += 1
+        epoch_total = sums["spatial"] + cfg.lambda_disparity * sums["disparity"]
+        history.append({"phase": "epoch", "epoch": done, "train": sums, "train_total": epoch_total})
+        if epoch_total > cfg.diverge_factor * max(initial["total"], 1e-6):
+            raise _diverged(f"epoch {done} loss {epoch_total:.3g} is over {cfg.diverge_factor:g}x "
+                            f"the starting {initial['total']:.3g}")
+        _save_checkpoint(ckpt_path, key, model, opt, "epochs", done, history)
+    bar.close()
+    final = _evaluate(model, clip, scale, cfg)
+    history.append({"phase": "final", "losses": final})
+
+    model.eval()
+    with torch.no_grad():
+        size = (rec.cameras.height, rec.cameras.width)
+        depth = []
+        for k in range(0, len(clip.images), 4):
+            d = _depth(model, clip.images[k:k + 4], scale)[:, None]
+            depth.append(F.interpolate(d, size=size, mode="bilinear", align_corners=False)[:, 0] if d.shape[-2:] != size else d[:, 0])
+        depth = torch.cat(depth).cpu().numpy().astype(np.float32)
+    np.save(stage.path / "depth.npy", depth)
+    save_weights(model, stage.path / "weights.safetensors", {"architecture": "PyDNet", "finetuned_on": str(rec.root)})
+    ckpt_path.unlink(missing_ok=True)
+    summary = {"pairs": P, "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),
+               "initial": initial, "final": final, "history": history, "seconds": round(time.perf_counter() - t0, 2),
+               "resumed": resumed is not None}
+    stage.finish(key, summary)
+    return FinetuneResult(depth, summary), key

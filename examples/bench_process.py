@@ -1,0 +1,119 @@
+"""Benchmark of ``cvd process`` end to end: prior alone vs the ``paper`` and ``default`` presets.
+
+    python examples/bench_process.py --out runs/bench_process --clips room:501 orbit:502 street:503
+    python examples/bench_process.py --clips room:504 --frames 100 --presets default   # the 100-frame timing
+
+Each clip is rendered with ``cvd synth`` (static scene, 640x360 by default) and processed with
+``cvd process --preset P`` in a subprocess, so peak memory is that run's own. The first preset
+runs every stage; later presets reuse its preprocessing (frames, sfm, pairs, flow: their config
+is the same in both presets) and their end-to-end time adds the first run's preprocessing time,
+their peak memory is the larger of both runs'. The "prior" row is the prior stage's depth
+(scaled to the SfM units) of the first run. All depth metrics use one scale per sequence.
+Prints a table and writes OUT/results.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cvd.metrics import evaluate
+from cvd.result import ResultFolder
+
+PREPROCESSING = ("frames", "sfm", "pairs", "flow")
+
+
+def prior_folder(out: Path, dst: Path) -> Path:
+    """The prior stage's depth as a result folder (for the "prior" row)."""
+    if dst.exists():
+        shutil.rmtree(dst)
+    prior = ResultFolder(dst)
+    dst.mkdir(parents=True)
+    shutil.copy(out / "cameras.json", prior.cameras_path)
+    for f, d in zip(ResultFolder(out).read_cameras().frames, np.load(out / "work" / "prior" / "depth.npy")):
+        prior.write_depth(f.name, d)
+    return dst
+
+
+def scores(pred: Path, gt: Path) -> dict:
+    m = evaluate(pred, gt)
+    return {"abs_rel": m["depth"]["sequence"]["abs_rel"], "delta1": m["depth"]["sequence"]["delta1"],
+            "consistency": m["consistency"]["mean"]}
+
+
+def run_clip(scene: str, seed: int, args) -> list[dict]:
+    root = args.out / f"{scene}_{seed}_{args.frames}f"
+    gt = root / "gt"
+    if not ResultFolder(gt).is_complete():
+        subprocess.run([sys.executable, "-m", "cvd.cli", "synth", str(gt), "--scene", scene, "--frames", str(args.frames),
+                        "--size", args.size, "--seed", str(seed), "--overwrite", "--quiet"], check=True)
+    rows, first = [], None
+    for preset in args.presets:
+        out = root / preset
+        if first is not None:  # reuse the first run's preprocessing
+            if out.exists():
+                shutil.rmtree(out)
+            for stage in PREPROCESSING:
+                shutil.copytree(first / "work" / stage, out / "work" / stage)
+        cmd = [sys.executable, "-m", "cvd.cli", "process", str(gt / "frames"), "--out", str(out), "--preset", preset,
+               "--quiet", "--resume" if first is not None else "--overwrite", *args.process_args.split()]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        row = {"clip": root.name, "scene": scene, "seed": seed, "preset": preset, "exit": p.returncode}
+        if p.returncode:
+            row["error"] = (p.stderr.strip().splitlines() or ["?"])[0]
+            rows.append(row)
+            continue
+        report = json.loads((out / "report.json").read_text())
+        seconds, peak = dict(report["seconds"]), max(report["peak_rss_mb"].values())
+        if first is not None:
+            base = json.loads((first / "report.json").read_text())
+            seconds.update({s: base["seconds"][s] for s in PREPROCESSING})
+            peak = max(peak, max(base["peak_rss_mb"].values()))
+        else:
+            first = out
+            rows.append({"clip": root.name, "scene": scene, "seed": seed, "preset": "prior", "exit": 0,
+                         **scores(prior_folder(out, root / "prior"), gt), "seconds": {"prior": seconds["prior"]}})
+        row.update(scores(out, gt))
+        row.update({"seconds": seconds, "end_to_end_s": sum(seconds.values()), "finetune_s": seconds["finetune"],
+                    "peak_rss_mb": peak, "pairs": report["stages"]["finetune"]["pairs"],
+                    "working_size": report["stages"]["finetune"]["working_size"]})
+        rows.append(row)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_process"))
+    ap.add_argument("--clips", nargs="+", default=["room:501", "orbit:502", "street:503"], help="scene:seed ...")
+    ap.add_argument("--presets", nargs="+", default=["default", "paper"])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--size", default="640x360")
+    ap.add_argument("--process-args", default="", help='extra cvd process options, e.g. "--threads 2"')
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    results_path = args.out / "results.json"
+    rows = []
+    print(f"{'clip':22s} {'preset':8s} {'AbsRel':>7s} {'delta1':>7s} {'consist':>8s} {'finetune s':>10s} "
+          f"{'end-to-end s':>12s} {'peak MB':>8s}")
+    for spec in args.clips:
+        scene, seed = spec.split(":")
+        for row in run_clip(scene, int(seed), args):
+            rows.append(row)
+            if row["exit"]:
+                print(f"{row['clip']:22s} {row['preset']:8s} exit {row['exit']}: {row['error']}", flush=True)
+                continue
+            timing = (f"{row['finetune_s']:10.1f} {row['end_to_end_s']:12.1f} {row['peak_rss_mb']:8.0f}"
+                      if "finetune_s" in row else f"{'':10s} {'':12s} {'':8s}")
+            print(f"{row['clip']:22s} {row['preset']:8s} {row['abs_rel']:7.4f} {row['delta1']:7.3f} "
+                  f"{row['consistency']:8.4f} {timing}", flush=True)
+            results_path.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

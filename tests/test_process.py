@@ -1,0 +1,124 @@
+"""``cvd process`` end to end on a small rendered clip: outputs, accuracy gain, caching, resume, bad input."""
+
+import shutil
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+
+from cvd.errors import EXIT_USAGE, CvdError
+from cvd.metrics import evaluate
+from cvd.pipeline import ProcessConfig, apply_settings, load_preset, preset_names, process
+from cvd.result import ResultFolder
+from cvd.synth import SynthConfig, render_clip
+
+FAST = {"finetune": {"warm_start_steps": 60, "epochs": 2, "resolution": 0.5}, "threads": 2}
+
+
+def _fast_config() -> ProcessConfig:
+    return apply_settings(load_preset("default"), FAST, "test")
+
+
+@pytest.fixture(scope="module")
+def clip_run(tmp_path_factory):
+    """16 rendered frames at 320x180 through the whole pipeline."""
+    root = tmp_path_factory.mktemp("process")
+    gt = render_clip(SynthConfig(scene="room", frames=16, width=320, height=180, seed=77), root / "gt", progress=False)
+    result = process(gt.frames_dir, root / "out", _fast_config(), progress=False)
+    return gt, result
+
+
+def _prior_folder(result, dst) -> ResultFolder:
+    """The prior stage's depth (SfM units) as a result folder, for comparison."""
+    prior = ResultFolder(dst)
+    prior.root.mkdir()
+    shutil.copy(result.out / "cameras.json", prior.cameras_path)
+    cams = ResultFolder(result.out).read_cameras()
+    for f, d in zip(cams.frames, np.load(result.out / "work" / "prior" / "depth.npy")):
+        prior.write_depth(f.name, d)
+    return prior
+
+
+def test_outputs_follow_the_format(clip_run):
+    gt, result = clip_run
+    out = ResultFolder(result.out)
+    assert result.report["status"] == "complete" and out.is_complete()
+    cams = out.read_cameras()
+    assert len(cams.frames) == 16
+    for f in cams.frames:
+        d = out.read_depth(f.name)
+        assert d.shape == (cams.height, cams.width) and (d > 0).all() and np.isfinite(d).all()
+        assert (out.root / "depth_vis" / f"{f.name}.png").is_file()
+    video = cv2.VideoCapture(str(out.root / "depth.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 16
+    assert int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 3 * cams.width
+    cloud = o3d.io.read_point_cloud(str(out.root / "pointcloud.ply"))
+    assert len(cloud.points) > 1000 and cloud.has_colors()
+
+
+def test_finetuning_lowers_loss_and_improves_depth(clip_run, tmp_path):
+    gt, result = clip_run
+    ft = result.report["stages"]["finetune"]
+    assert ft["final"]["total"] < 0.8 * ft["initial"]["total"]
+    assert [h["phase"] for h in ft["history"]] == ["prior", "warm_start", "epoch", "epoch", "final"]
+    prior = evaluate(_prior_folder(result, tmp_path / "prior").root, gt.root)
+    final = evaluate(result.out, gt.root)
+    assert final["consistency"]["mean"] < 0.7 * prior["consistency"]["mean"]
+    assert final["depth"]["sequence"]["abs_rel"] < prior["depth"]["sequence"]["abs_rel"]
+    assert final["depth"]["sequence"]["abs_rel"] < 0.12
+
+
+def test_rerun_reuses_every_stage(clip_run):
+    gt, result = clip_run
+    record = result.out / "work" / "finetune" / "stage.json"
+    before = record.stat().st_mtime_ns
+    again = process(gt.frames_dir, result.out, _fast_config(), resume=True, progress=False)
+    assert record.stat().st_mtime_ns == before
+    assert again.report["seconds"]["finetune"] < 1.0 and again.report["status"] == "complete"
+    with pytest.raises(CvdError, match="already holds a complete result"):
+        process(gt.frames_dir, result.out, _fast_config(), progress=False)
+
+
+def test_interrupted_finetuning_resumes(clip_run, tmp_path, monkeypatch):
+    gt, result = clip_run
+    out = tmp_path / "out"
+    shutil.copytree(result.out / "work", out / "work", ignore=shutil.ignore_patterns("finetune"))
+    calls = {"n": 0}
+    step = torch.optim.Adam.step
+
+    def interrupting_step(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 70:  # in the first epoch, after the warm start's checkpoint
+            raise KeyboardInterrupt
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", interrupting_step)
+    with pytest.raises(KeyboardInterrupt):
+        process(gt.frames_dir, out, _fast_config(), progress=False)
+    assert not ResultFolder(out).is_complete()
+    assert (out / "work" / "finetune" / "checkpoint.pt").is_file()
+    monkeypatch.setattr(torch.optim.Adam, "step", step)
+    again = process(gt.frames_dir, out, _fast_config(), resume=True, progress=False)
+    ft = again.report["stages"]["finetune"]
+    assert ft["resumed"] and again.report["status"] == "complete"
+    assert [h["phase"] for h in ft["history"]] == ["prior", "warm_start", "epoch", "epoch", "final"]
+
+
+def test_bad_inputs(clip_run, tmp_path):
+    gt, _ = clip_run
+    few = tmp_path / "few"
+    few.mkdir()
+    for p in sorted(gt.frames_dir.glob("*.png"))[:5]:
+        shutil.copy(p, few / p.name)
+    with pytest.raises(CvdError, match="only 5 usable frame") as err:
+        process(few, tmp_path / "o", _fast_config(), progress=False)
+    assert err.value.code == EXIT_USAGE
+    assert not (tmp_path / "o" / "report.json").exists()
+    with pytest.raises(CvdError, match="unknown setting finetune.epoch"):
+        apply_settings(ProcessConfig(), {"finetune": {"epoch": 3}}, "test")
+    with pytest.raises(CvdError, match="must be int"):
+        apply_settings(ProcessConfig(), {"finetune": {"epochs": "many"}}, "test")
+    assert {"default", "paper"} <= set(preset_names())
+    assert load_preset("paper").finetune.epochs == 20

@@ -55,7 +55,7 @@ def _cmd_train_prior(args) -> int:
     from .train_prior import TrainPriorConfig, train_prior
 
     w, h = args.size
-    cfg = TrainPriorConfig(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+    cfg = TrainPriorConfig(data=args.data, data_dir=args.data_dir, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                            width=w, height=h, val_every=args.val_every, seed=args.seed, threads=args.threads,
                            device=args.device, init=args.weights, command="cvd " + " ".join(sys.argv[1:]))
     final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
@@ -173,8 +173,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train-prior", help="train the PyD-Net depth prior",
                        description="Train PyD-Net; checkpoints every 50 steps into --out, --resume continues.")
-    p.add_argument("--data", default="synthetic", choices=["synthetic"],
-                   help="training data: 'synthetic' streams random rendered scenes (default)")
+    p.add_argument("--data", default="synthetic", choices=["synthetic", "rgbd", "stereo"],
+                   help="training data: 'synthetic' streams random rendered scenes (default); 'rgbd' reads "
+                        "DATA_DIR/frames (or rgb) + DATA_DIR/depth (.npy, or 16-bit png in mm); 'stereo' reads "
+                        "rectified pairs in the KITTI raw layout (image_02/data + image_03/data) and trains "
+                        "self-supervised (Monodepth losses)")
+    p.add_argument("data_dir", type=Path, nargs="?", default=None, help="dataset folder for --data rgbd|stereo")
     p.add_argument("--out", type=Path, default=Path("runs/prior"), help="run folder (default: runs/prior)")
     p.add_argument("--steps", type=int, default=4000, help="optimiser steps (default: 4000)")
     p.add_argument("--batch-size", type=int, default=8, help="images per step (default: 8)")

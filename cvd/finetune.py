@@ -36,7 +36,7 @@ from .cache import StageDir, fingerprint
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .flow import FlowStore
 from .geometry import rescale_intrinsics, sample, triangulate_flow
-from .losses import geometric_pair_losses
+from .losses import edge_aware_smoothness, geometric_pair_losses
 from .models.pydnet import disparity_to_depth
 from .models.weights import save_weights
 from .prior import PriorConfig, PriorDepth, load_prior, sparse_depth_samples
@@ -189,11 +189,7 @@ def anchor_loss(depth: torch.Tensor, frames: list[int], clip: ClipTensors) -> to
 def smoothness_loss(depth: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
     """Edge-aware smoothness of mean-normalised disparity: (B, H, W) depth, (B, 3, H, W) images."""
     disp = 1.0 / depth
-    disp = disp / disp.mean(dim=(1, 2), keepdim=True)
-    dx, dy = (disp[:, :, 1:] - disp[:, :, :-1]).abs(), (disp[:, 1:] - disp[:, :-1]).abs()
-    wx = torch.exp(-(images[..., 1:] - images[..., :-1]).abs().mean(1))
-    wy = torch.exp(-(images[:, :, 1:] - images[:, :, :-1]).abs().mean(1))
-    return (dx * wx).mean() + (dy * wy).mean()
+    return edge_aware_smoothness((disp / disp.mean(dim=(1, 2), keepdim=True))[:, None], images)
 
 
 @torch.no_grad()

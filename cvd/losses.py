@@ -97,3 +97,72 @@ def geometric_pair_losses(
     zero = torch.zeros_like(spatial)
     return (torch.where(valid, spatial, zero).flatten(1).sum(1) / n,
             torch.where(valid, disparity, zero).flatten(1).sum(1) / n, valid)
+
+
+# --- Monodepth-style stereo self-supervision (``cvd train-prior --data stereo``) --------------
+
+STEREO_MAX_DISPARITY = 0.3  # a sigmoid of 1 is a disparity of 0.3 x the image width (Monodepth)
+
+
+def warp_horizontal(image: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
+    """Sample (B, C, H, W) ``image`` at x - disparity * W, per pixel.
+
+    ``disparity``: (B, 1, H, W) as a fraction of the width. Warping the right
+    image with the left disparity reconstructs the left image.
+    """
+    B, _, H, W = image.shape
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, H, device=image.device, dtype=image.dtype),
+                            torch.linspace(-1, 1, W, device=image.device, dtype=image.dtype), indexing="ij")
+    grid = torch.stack([xs.expand(B, H, W) - 2 * disparity[:, 0] * W / max(W - 1, 1), ys.expand(B, H, W)], -1)
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) structural similarity over 3x3 windows (edges replicated), same size."""
+    c1, c2 = 0.01**2, 0.03**2
+    pool = lambda t: F.avg_pool2d(F.pad(t, (1, 1, 1, 1), mode="replicate"), 3, 1)
+    mu_x, mu_y = pool(x), pool(y)
+    sx = pool(x * x) - mu_x**2
+    sy = pool(y * y) - mu_y**2
+    sxy = pool(x * y) - mu_x * mu_y
+    return ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sx + sy + c2))
+
+
+def appearance_loss(reconstructed: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """alpha * (1 - SSIM) / 2 + (1 - alpha) * L1, averaged; (B, C, H, W) images."""
+    s = ((1 - ssim(reconstructed, target)) / 2).clamp(0, 1).mean()
+    return alpha * s + (1 - alpha) * (reconstructed - target).abs().mean()
+
+
+def edge_aware_smoothness(disparity: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Mean |grad d| * exp(-|grad I|) of (B, 1, H, W) disparity and (B, C, H, W) image."""
+    dx = (disparity[..., 1:] - disparity[..., :-1]).abs()
+    dy = (disparity[..., 1:, :] - disparity[..., :-1, :]).abs()
+    wx = torch.exp(-(image[..., 1:] - image[..., :-1]).abs().mean(1, keepdim=True))
+    wy = torch.exp(-(image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True))
+    mean = lambda t: t.sum() / max(t.numel(), 1)  # a 1-pixel-high coarse scale has no vertical gradient
+    return mean(dx * wx) + mean(dy * wy)
+
+
+def stereo_losses(disp_left: torch.Tensor, disp_right: torch.Tensor, left: torch.Tensor, right: torch.Tensor,
+                  smoothness_weight: float = 0.1, lr_weight: float = 1.0) -> dict[str, torch.Tensor]:
+    """Monodepth losses at one scale, both views.
+
+    Args:
+        disp_left, disp_right: (B, 1, h, w) disparities as fractions of the width
+            (left-to-right and right-to-left); left, right: (B, 3, H, W) rectified images
+            (resized to (h, w) here).
+    Returns:
+        appearance, smoothness, left_right and their weighted ``total``.
+    """
+    size = disp_left.shape[-2:]
+    L = F.interpolate(left, size=size, mode="area") if left.shape[-2:] != size else left
+    R = F.interpolate(right, size=size, mode="area") if right.shape[-2:] != size else right
+    left_rec = warp_horizontal(R, disp_left)
+    right_rec = warp_horizontal(L, -disp_right)
+    appearance = appearance_loss(left_rec, L) + appearance_loss(right_rec, R)
+    smooth = edge_aware_smoothness(disp_left, L) + edge_aware_smoothness(disp_right, R)
+    lr = ((disp_left - warp_horizontal(disp_right, disp_left)).abs().mean()
+          + (disp_right - warp_horizontal(disp_left, -disp_right)).abs().mean())
+    return {"appearance": appearance, "smoothness": smooth, "left_right": lr,
+            "total": appearance + smoothness_weight * smooth + lr_weight * lr}

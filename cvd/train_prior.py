@@ -16,6 +16,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -23,9 +24,12 @@ from tqdm import tqdm
 
 from .device import select_device
 from .errors import CvdError
-from .losses import downsample_depth, gradient_matching_loss, scale_invariant_log_loss
+from .frames import natural_key
+from .losses import (STEREO_MAX_DISPARITY, downsample_depth, gradient_matching_loss, scale_invariant_log_loss,
+                     stereo_losses)
 from .models.pydnet import PyDNet, disparity_to_depth
 from .models.weights import load_into, save_weights
+from .result import read_image
 from .synth.camera import intrinsics_from_fov, rotation
 from .synth.render import Renderer
 from .synth.scenes import SCENES, build_scene
@@ -35,12 +39,17 @@ from .synth.scenes import SCENES, build_scene
 TRAIN_SEED_BASE = 10_000_000
 VAL_SEED_BASE = 5_000_000
 SCENE_WEIGHTS = (0.4, 0.3, 0.3)
+DATA_MODES = ("synthetic", "rgbd", "stereo")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+SMOOTHNESS_WEIGHT, LEFT_RIGHT_WEIGHT = 0.1, 1.0  # Monodepth's weights, at every output scale
+HELD_OUT = 0.1  # share of an rgbd / stereo folder kept for validation
 GRADIENT_WEIGHT = 0.5
 
 
 @dataclass
 class TrainPriorConfig:
     data: str = "synthetic"
+    data_dir: Path | None = None
     out: Path = Path("runs/prior")
     steps: int = 4000
     batch_size: int = 8
@@ -63,6 +72,125 @@ class TrainPriorConfig:
                            hint="use e.g. --size 320x192")
         if self.steps < 1 or self.batch_size < 1:
             raise CvdError("--steps and --batch-size must be positive")
+        if self.data not in DATA_MODES:
+            raise CvdError(f"unknown --data {self.data!r}", hint=f"use one of {', '.join(DATA_MODES)}")
+        if self.data != "synthetic" and self.data_dir is None:
+            raise CvdError(f"--data {self.data} needs a folder", hint=f"cvd train-prior --data {self.data} DIR ...")
+
+
+def augment_colour(images: list[np.ndarray], rng: np.random.Generator) -> list[np.ndarray]:
+    """The same random channel order, gain, gamma, contrast and noise level for each (H, W, 3) [0, 1] image."""
+    perm = rng.permutation(3) if rng.random() < 0.3 else np.arange(3)
+    gain, gamma, contrast, sigma = rng.uniform(0.7, 1.3), rng.uniform(0.8, 1.25), rng.uniform(0.8, 1.2), rng.uniform(0, 4) / 255
+    out = []
+    for rgb in images:
+        img = np.clip(rgb[..., perm] * gain, 0, 1) ** gamma
+        img = (img - img.mean()) * contrast + img.mean()
+        img = img + rng.normal(0, sigma, img.shape)
+        out.append(np.clip(img, 0, 1).astype(np.float32))
+    return out
+
+
+def _to_batch(images: list[np.ndarray]) -> torch.Tensor:
+    return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous()
+
+
+def _image_files(folder: Path) -> dict[str, Path]:
+    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES} if folder.is_dir() else {}
+
+
+def _read_rgb(path: Path, size: tuple[int, int]) -> np.ndarray:
+    return cv2.resize(read_image(path), size, interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+
+
+def _read_depth(path: Path, size: tuple[int, int]) -> np.ndarray:
+    """Depth from .npy (any unit) or 16-bit .png (millimetres); 0 = invalid; nearest-neighbour resize."""
+    if path.suffix == ".npy":
+        depth = np.load(path, allow_pickle=False).astype(np.float32)
+    else:
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 2:
+            raise CvdError(f"cannot read depth image {path}", hint="depth PNGs must be single-channel 16-bit (mm)")
+        depth = raw.astype(np.float32) / 1000
+    return cv2.resize(np.where(np.isfinite(depth), depth, 0), size, interpolation=cv2.INTER_NEAREST)
+
+
+class RgbdViews:
+    """Image + depth pairs from a folder: ``DIR/frames`` or ``DIR/rgb`` (png/jpg) and ``DIR/depth``
+    (.npy in any unit, or 16-bit .png in millimetres) with matching names -- a cvd result folder
+    qualifies. The last ``HELD_OUT`` share of the names (sorted) is the validation split."""
+
+    def __init__(self, root: Path, seed: int, width: int, height: int, split: str = "train"):
+        root = Path(root)
+        images = _image_files(root / "frames") or _image_files(root / "rgb")
+        depth_dir = root / "depth"
+        depths = {p.stem: p for p in sorted(depth_dir.glob("*")) if p.suffix in (".npy", ".png")} if depth_dir.is_dir() else {}
+        names = sorted(set(images) & set(depths), key=natural_key)
+        if len(names) < 2:
+            raise CvdError(f"{root} holds {len(names)} image/depth pairs",
+                           hint="expected DIR/frames (or DIR/rgb) and DIR/depth with matching file names")
+        cut = max(1, min(len(names) - 1, int(len(names) * (1 - HELD_OUT))))  # at least one held out
+        names = names[:cut] if split == "train" else names[cut:]
+        self.items = [(images[n], depths[n]) for n in names]
+        self.rng = np.random.default_rng(seed)
+        self.size = (width, height)
+
+    def state(self) -> dict:
+        return {"rng": self.rng.bit_generator.state}
+
+    def load_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
+
+    def batch(self, n: int, augment: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """(n, 3, H, W) images and (n, H, W) depths; half are flipped left-right when augmenting."""
+        picks = self.rng.integers(len(self.items), size=n) if augment else np.arange(n) % len(self.items)
+        imgs, depths = [], []
+        for k in picks:
+            rgb, depth = _read_rgb(self.items[k][0], self.size), _read_depth(self.items[k][1], self.size)
+            if augment:
+                rgb = augment_colour([rgb], self.rng)[0]
+                if self.rng.random() < 0.5:
+                    rgb, depth = rgb[:, ::-1], depth[:, ::-1]
+            imgs.append(np.ascontiguousarray(rgb))
+            depths.append(np.ascontiguousarray(depth))
+        return _to_batch(imgs), torch.from_numpy(np.stack(depths))
+
+
+class StereoPairs:
+    """Rectified stereo pairs in the KITTI raw layout: every ``image_02/data/NAME`` under DIR with a
+    matching ``image_03/data/NAME`` (left, right). Drives are split by name: the last ``HELD_OUT``
+    share of the pairs (sorted by path) is the validation split."""
+
+    def __init__(self, root: Path, seed: int, width: int, height: int, split: str = "train"):
+        pairs = []
+        for left_dir in sorted(Path(root).rglob("image_02")):
+            right = _image_files(left_dir.parent / "image_03" / "data")
+            for name, left in _image_files(left_dir / "data").items():
+                if name in right:
+                    pairs.append((left, right[name]))
+        if len(pairs) < 2:
+            raise CvdError(f"{root} holds {len(pairs)} stereo pairs",
+                           hint="expected the KITTI raw layout: .../image_02/data/*.png with .../image_03/data/*.png")
+        cut = max(1, min(len(pairs) - 1, int(len(pairs) * (1 - HELD_OUT))))  # at least one held out
+        self.items = pairs[:cut] if split == "train" else pairs[cut:]
+        self.rng = np.random.default_rng(seed)
+        self.size = (width, height)
+
+    state, load_state = RgbdViews.state, RgbdViews.load_state
+
+    def batch(self, n: int, augment: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """(n, 3, H, W) left and right images. A flipped pair swaps sides (Monodepth), so it stays a left/right pair."""
+        picks = self.rng.integers(len(self.items), size=n) if augment else np.arange(n) % len(self.items)
+        lefts, rights = [], []
+        for k in picks:
+            left, right = (_read_rgb(p, self.size) for p in self.items[k])
+            if augment:
+                left, right = augment_colour([left, right], self.rng)
+                if self.rng.random() < 0.5:
+                    left, right = right[:, ::-1], left[:, ::-1]
+            lefts.append(np.ascontiguousarray(left))
+            rights.append(np.ascontiguousarray(right))
+        return _to_batch(lefts), _to_batch(rights)
 
 
 class SyntheticViews:
@@ -113,15 +241,7 @@ class SyntheticViews:
             v = renderer.render(K, T, self.width, self.height, s)
             if (v.depth > 0).mean() > 0.95 and (v.depth[v.depth > 0] < 0.25).mean() < 0.2:
                 break
-        return self._augment(v.rgb), v.depth
-
-    def _augment(self, rgb: np.ndarray) -> np.ndarray:
-        rng = self.rng
-        img = rgb[..., rng.permutation(3)] if rng.random() < 0.3 else rgb
-        img = np.clip(img * rng.uniform(0.7, 1.3), 0, 1) ** rng.uniform(0.8, 1.25)
-        img = (img - img.mean()) * rng.uniform(0.8, 1.2) + img.mean()
-        img = img + rng.normal(0, rng.uniform(0, 4) / 255, img.shape)
-        return np.clip(img, 0, 1).astype(np.float32)
+        return augment_colour([v.rgb], rng)[0], v.depth
 
     def batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(n, 3, H, W) images and (n, H, W) depths; half are flipped left-right."""
@@ -153,6 +273,36 @@ def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor) -> torch.T
     return total
 
 
+def stereo_loss(model: PyDNet, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """Monodepth self-supervision summed over the output scales. The right view's disparity is
+    the network's output on the mirrored right image, mirrored back (one network, one forward pass)."""
+    outputs = model(torch.cat([left, right.flip(-1)]).contiguous(memory_format=torch.channels_last))
+    B = left.shape[0]
+    total = left.new_zeros(())
+    for disp in outputs:
+        d_left, d_right = STEREO_MAX_DISPARITY * disp[:B], STEREO_MAX_DISPARITY * disp[B:].flip(-1)
+        total = total + stereo_losses(d_left, d_right, left, right, SMOOTHNESS_WEIGHT, LEFT_RIGHT_WEIGHT)["total"]
+    return total
+
+
+def batch_loss(data: str, model: PyDNet, batch: tuple[torch.Tensor, torch.Tensor], device) -> torch.Tensor:
+    """The training loss of one batch for a data mode."""
+    a, b = (t.to(device) for t in batch)
+    if data == "stereo":
+        return stereo_loss(model, a, b)
+    return supervised_loss(model(a.contiguous(memory_format=torch.channels_last)), b)
+
+
+@torch.no_grad()
+def validate_stereo(model: PyDNet, left: torch.Tensor, right: torch.Tensor, device) -> dict:
+    """Mean stereo loss on held-out pairs."""
+    model.eval()
+    losses = [stereo_loss(model, left[k:k + 8].to(device), right[k:k + 8].to(device)).item()
+              for k in range(0, len(left), 8)]
+    model.train()
+    return {"stereo_loss": float(np.mean(losses))}
+
+
 @torch.no_grad()
 def validate(model: PyDNet, images: torch.Tensor, depths: torch.Tensor, device) -> dict:
     """AbsRel and delta1 on held-out views, each image aligned by its median ratio,
@@ -174,14 +324,32 @@ def validate(model: PyDNet, images: torch.Tensor, depths: torch.Tensor, device) 
 
 
 def _validation_set(cfg: TrainPriorConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Held-out (images, depths) -- or (left, right) for stereo -- cached in ``OUT/validation.npz``."""
     path = cfg.out / "validation.npz"
     if path.is_file():
         z = np.load(path)
-        return torch.from_numpy(z["images"]), torch.from_numpy(z["depths"])
-    stream = SyntheticViews(seed=12345, width=cfg.width, height=cfg.height, views_per_scene=4, seed_base=VAL_SEED_BASE)
-    imgs, depths = stream.batch(cfg.val_views)
-    np.savez_compressed(path, images=imgs.numpy(), depths=depths.numpy())
-    return imgs, depths
+        a, b = ("a", "b") if "a" in z.files else ("images", "depths")  # runs started before stereo support
+        return torch.from_numpy(z[a]), torch.from_numpy(z[b])
+    if cfg.data == "synthetic":
+        stream = SyntheticViews(seed=12345, width=cfg.width, height=cfg.height, views_per_scene=4, seed_base=VAL_SEED_BASE)
+        a, b = stream.batch(cfg.val_views)
+    else:
+        source = (RgbdViews if cfg.data == "rgbd" else StereoPairs)(cfg.data_dir, 0, cfg.width, cfg.height, "val")
+        a, b = source.batch(min(cfg.val_views, len(source.items)), augment=False)
+    np.savez_compressed(path, a=a.numpy(), b=b.numpy())
+    return a, b
+
+
+def _training_stream(cfg: TrainPriorConfig):
+    if cfg.data == "synthetic":
+        return SyntheticViews(cfg.seed, cfg.width, cfg.height, cfg.views_per_scene)
+    return (RgbdViews if cfg.data == "rgbd" else StereoPairs)(cfg.data_dir, cfg.seed, cfg.width, cfg.height, "train")
+
+
+def _format_validation(val: dict) -> str:
+    if "stereo_loss" in val:
+        return f"val stereo_loss {val['stereo_loss']:.4f}"
+    return f"val abs_rel {val['abs_rel']:.4f} delta1 {val['delta1']:.3f} (constant depth {val['constant_abs_rel']:.4f})"
 
 
 def _lr_factor(step: int, total: int) -> float:
@@ -201,8 +369,6 @@ def _save_checkpoint(path: Path, model, opt, step: int, stream: SyntheticViews, 
 def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = True) -> dict:
     """Train and write ``cfg.out/weights.safetensors``; returns the final validation numbers."""
     cfg.validate()
-    if cfg.data != "synthetic":
-        raise CvdError(f"--data {cfg.data} is not supported", hint="use --data synthetic")
     device = select_device(cfg.device, cfg.threads)
     torch.manual_seed(cfg.seed)
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -211,7 +377,7 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     if cfg.init:
         load_into(model, cfg.init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    stream = SyntheticViews(cfg.seed, cfg.width, cfg.height, cfg.views_per_scene)
+    stream = _training_stream(cfg)
     start, history = 0, []
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
@@ -223,7 +389,8 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     elif ckpt_path.is_file():
         raise CvdError(f"{cfg.out} already holds a training run", hint="pass --resume to continue it, or choose another --out")
     (cfg.out / "config.json").write_text(json.dumps({k: str(v) for k, v in asdict(cfg).items()}, indent=1))
-    val_images, val_depths = _validation_set(cfg)
+    val_a, val_b = _validation_set(cfg)
+    check = validate_stereo if cfg.data == "stereo" else validate
     log = open(cfg.out / "log.jsonl", "a")
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=start, desc="train-prior", unit="step", disable=not progress)
@@ -232,9 +399,7 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     for step in range(start, cfg.steps):
         for g in opt.param_groups:
             g["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
-        images, depths = stream.batch(cfg.batch_size)
-        images = images.to(device).contiguous(memory_format=torch.channels_last)
-        loss = supervised_loss(model(images), depths.to(device))
+        loss = batch_loss(cfg.data, model, stream.batch(cfg.batch_size), device)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -244,20 +409,19 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
         bar.update(1)
         done = step + 1
         if done % cfg.val_every == 0 or done == cfg.steps:
-            val = validate(model, val_images, val_depths, device)
+            val = check(model, val_a, val_b, device)
             entry = {"step": done, "loss": running, "seconds": round(time.time() - t0, 1), **val}
             history.append(entry)
             log.write(json.dumps(entry) + "\n")
             log.flush()
-            bar.write(f"step {done}: loss {running:.4f} val abs_rel {val['abs_rel']:.4f} delta1 {val['delta1']:.3f} "
-                      f"(constant depth {val['constant_abs_rel']:.4f})")
+            bar.write(f"step {done}: loss {running:.4f} {_format_validation(val)}")
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             _save_checkpoint(ckpt_path, model, opt, done, stream, history)
     bar.close()
-    final = history[-1] if history else validate(model, val_images, val_depths, device)
+    final = history[-1] if history else check(model, val_a, val_b, device)
     save_weights(model, cfg.out / "weights.safetensors", {
         "architecture": "PyDNet", "parameters": sum(p.numel() for p in model.parameters()),
-        "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "steps": cfg.steps,
+        "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""), "steps": cfg.steps,
         "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
         "validation": final, "history": history, "date": time.strftime("%Y-%m-%d"),
     })

@@ -49,3 +49,24 @@ def render_rotation_only(folder: Path, n: int = 12, size=(240, 136), seed: int =
         v = renderer.render(K, T, *size)
         cv2.imwrite(str(folder / f"{k:06d}.png"), (v.rgb[..., ::-1] * 255).astype(np.uint8))
     return folder
+
+
+def render_stereo_drive(root: Path, pairs: int, width: int, height: int, seed: int, baseline: float = 0.3) -> Path:
+    """Rectified stereo pairs of a rendered street in the KITTI raw layout
+    (``root/drive/image_02/data/*.png`` left, ``image_03`` right: the camera moved +baseline along x)."""
+    scene = build_scene("street", seed)
+    renderer = Renderer(scene, threads=1)
+    K = intrinsics_from_fov(width, height, 70.0)
+    drive = Path(root) / "2026_01_01" / "2026_01_01_drive_0001_sync"
+    for side in ("image_02", "image_03"):
+        (drive / side / "data").mkdir(parents=True, exist_ok=True)
+    for k in range(pairs):
+        s = k / max(pairs - 1, 1)
+        left = scene.path.cam_from_world(s)
+        right = left.copy()
+        right[0, 3] -= baseline
+        for side, T in (("image_02", left), ("image_03", right)):
+            rgb = renderer.render(K, T, width, height, s).rgb
+            cv2.imwrite(str(drive / side / "data" / f"{k:010d}.png"),
+                        cv2.cvtColor((np.clip(rgb, 0, 1) * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
+    return Path(root)

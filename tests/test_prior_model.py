@@ -1,5 +1,6 @@
 import os
 
+import numpy as np
 import pytest
 import torch
 
@@ -112,3 +113,22 @@ def test_predict_writes_a_result_folder(tmp_path, room_clip):
     p = subprocess.run([sys.executable, "-m", "cvd.cli", "predict", str(single), "--out", str(tmp_path / "bad"),
                         "--weights", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=300)
     assert p.returncode == 2 and "weights file not found" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_shipped_weights_order_depth_on_a_rendered_frame(tmp_path):
+    """The default weights load (checksum verified) and get near/far right on an unseen street view."""
+    from cvd.prior import load_prior, predict_depth
+    from cvd.synth import SynthConfig, render_clip
+
+    model, meta = load_prior(None)
+    assert meta["architecture"] == "PyDNet" and meta["data"] == "synthetic"
+    clip = render_clip(SynthConfig(scene="street", frames=2, width=384, height=224, seed=4242), tmp_path / "s",
+                       progress=False)
+    name = clip.read_cameras().frames[0].name
+    gt = clip.read_depth(name)
+    pred = predict_depth(model, [clip.read_frame(name)])[0]
+    fifth = gt.shape[0] // 5
+    assert (1 / gt[-fifth:]).mean() > (1 / gt[:fifth]).mean()  # the property holds in the ground truth ...
+    assert (1 / pred[-fifth:]).mean() > (1 / pred[:fifth]).mean()  # ... and in the prediction
+    ranks = lambda a: np.argsort(np.argsort(a.ravel()))
+    assert np.corrcoef(ranks(pred), ranks(gt))[0, 1] > 0.5

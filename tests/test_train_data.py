@@ -1,0 +1,80 @@
+"""cvd train-prior's data modes: stereo losses, and one real training step of each mode."""
+
+import numpy as np
+import torch
+
+from cvd.losses import stereo_losses, warp_horizontal
+from cvd.models.pydnet import PyDNet
+from cvd.train_prior import RgbdViews, StereoPairs, SyntheticViews, TrainPriorConfig, batch_loss, train_prior
+from tests.helpers import render_stereo_drive
+
+
+def _texture(H: int, W: int, seed: int = 0) -> torch.Tensor:
+    """(1, 3, H, W) smooth random texture, constant in the 8 columns at each side (so clamped warps are exact)."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.nn.functional.interpolate(torch.rand(1, 3, H // 4, W // 4, generator=g), size=(H, W), mode="bicubic")
+    window = torch.ones(W)
+    window[:8], window[-8:] = 0, 0
+    return (0.5 + (t - 0.5) * window).clamp(0, 1)
+
+
+def test_stereo_losses_vanish_for_the_true_disparity_and_not_otherwise():
+    H, W = 32, 64
+    right = _texture(H, W)
+    true = torch.full((1, 1, H, W), 3.0 / W)  # 3 pixels
+    left = warp_horizontal(right, true)
+    perfect = stereo_losses(true, true, left, right)
+    assert all(v.item() < 1e-4 for v in perfect.values()), {k: v.item() for k, v in perfect.items()}
+    wrong = stereo_losses(true * 2, true * 2, left, right)
+    assert wrong["appearance"].item() > 0.01
+    mismatched = stereo_losses(true, true * 2, left, right)
+    assert mismatched["left_right"].item() > 1e-3
+    bumpy = true + 0.02 * torch.rand(1, 1, H, W)
+    assert stereo_losses(bumpy, bumpy, left, right)["smoothness"].item() > 0
+
+
+def _steps_lower_loss(data: str, batch, steps: int = 8) -> tuple[float, float]:
+    torch.manual_seed(0)
+    model = PyDNet().to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(steps):
+        loss = batch_loss(data, model, batch, "cpu")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return losses[0], losses[-1]
+
+
+def test_stereo_step_lowers_the_loss(tmp_path):
+    root = render_stereo_drive(tmp_path / "kitti", pairs=3, width=192, height=128, seed=7)
+    pairs = StereoPairs(root, seed=0, width=128, height=64)
+    assert len(pairs.items) == 2  # one of three held out
+    first, last = _steps_lower_loss("stereo", pairs.batch(2, augment=False))
+    assert last < first
+
+
+def test_rgbd_step_lowers_the_loss(room_clip):
+    views = RgbdViews(room_clip.root, seed=0, width=128, height=64)
+    images, depths = views.batch(2)
+    assert images.shape == (2, 3, 64, 128) and depths.shape == (2, 64, 128) and (depths > 0).all()
+    first, last = _steps_lower_loss("rgbd", (images, depths))
+    assert last < first
+
+
+def test_synthetic_step_lowers_the_loss():
+    batch = SyntheticViews(seed=3, width=128, height=64, views_per_scene=4, pool=1).batch(2)
+    first, last = _steps_lower_loss("synthetic", batch)
+    assert last < first
+
+
+def test_train_prior_stereo_runs_resumes_and_writes_weights(tmp_path):
+    root = render_stereo_drive(tmp_path / "kitti", pairs=3, width=128, height=64, seed=8)
+    cfg = TrainPriorConfig(data="stereo", data_dir=root, out=tmp_path / "run", steps=2, batch_size=1, width=128,
+                           height=64, val_every=1, checkpoint_every=1, threads=1)
+    train_prior(cfg, progress=False)
+    cfg.steps = 3
+    final = train_prior(cfg, resume=True, progress=False)
+    assert np.isfinite(final["stereo_loss"])
+    assert (tmp_path / "run" / "weights.safetensors").is_file()

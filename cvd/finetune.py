@@ -64,10 +64,10 @@ class FinetuneConfig:
     grad_clip: gradient-norm limit (0: off); diverge_factor: stop when an epoch's loss
     exceeds this times the starting loss."""
 
-    epochs: int = 2
-    lr: float = 4e-4
+    epochs: int = 3
+    lr: float = 1e-4
     pairs_per_batch: int = 4
-    resolution: float = 1.0
+    resolution: float = 0.5
     train: str = "all"
     lambda_disparity: float = 0.1
     robust_px: float = 2.0
@@ -243,6 +243,17 @@ def _save_checkpoint(path: Path, key: str, model, opt, phase: str, done: int, hi
     os.replace(tmp, path)
 
 
+def _step(loss: torch.Tensor, opt, params, cfg: FinetuneConfig, where: str) -> None:
+    """One optimiser step, refusing a non-finite loss."""
+    if not torch.isfinite(loss):
+        raise _diverged(f"non-finite loss {where}")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+    opt.step()
+
+
 def _diverged(message: str) -> CvdError:
     return CvdError(f"fine-tuning diverged: {message}",
                     hint="the flow or poses of this clip are unreliable; try the default preset (robust losses), "
@@ -302,13 +313,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             idx = torch.from_numpy(frames).to(device)
             depth = _depth(model, clip.images[idx], scale)
             loss = (weight[idx] * (torch.log(depth) - log_target[idx]).abs()).mean()
-            if not torch.isfinite(loss):
-                raise _diverged(f"non-finite warm-start loss at step {done}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
+            _step(loss, opt, params, cfg, f"at warm-start step {done}")
             done += 1
             bar.set_postfix(loss=f"{loss.item():.4f}")
             bar.update(1)
@@ -344,13 +349,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             if cfg.smoothness_weight > 0:
                 terms["smoothness"] = smoothness_loss(depth, clip.images[idx])
                 loss = loss + cfg.smoothness_weight * terms["smoothness"]
-            if not torch.isfinite(loss):
-                raise _diverged(f"non-finite loss in epoch {done + 1}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
+            _step(loss, opt, params, cfg, f"in epoch {done + 1}")
             for name, value in terms.items():
                 sums[name] += value.item() / steps_per_epoch
             bar.set_postfix(spatial=f"{spatial.item():.3f}", disparity=f"{disparity.item():.3f}")

@@ -7,7 +7,8 @@ Accuracy: per-frame prior depth (``cvd predict``) scored by ``cvd eval`` with on
 sequence, next to a constant-depth baseline under the same alignment, on 60-frame 640x360 clips
 of each scene kind (seeds never used in training: training draws seeds >= 10 000 000).
 KITTI: on how many frames the mean predicted disparity of the bottom fifth exceeds the top fifth's.
-Speed: frames/s of batched inference at 384x224, and how much loading the model and running a
+Writes a contact sheet (frame | depth, each row normalised on its own) to OUT/kitti_contact_sheet.jpg.
+Speed: frames/s of batched inference at 384x224 (the prior stage's batch size), and how much loading the model and running a
 batch raise the peak resident memory above the idle interpreter (after imports).
 """
 
@@ -21,11 +22,13 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
+from cvd.export import colorize
 from cvd.metrics import evaluate
-from cvd.prior import load_prior, predict_depth
+from cvd.prior import PriorConfig, load_prior, predict_depth
 from cvd.result import ResultFolder, read_image
 
 KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "kitti_frames"
@@ -56,30 +59,37 @@ def accuracy(weights: Path, out: Path, seeds: list[int]) -> list[dict]:
     return rows
 
 
-def kitti_ordering(model) -> dict | None:
+def kitti_ordering(model, sheet: Path) -> dict | None:
     if not KITTI.is_dir():
         return None
-    wins, total = 0, 0
+    wins, total, rows = 0, 0, []
     for path in sorted(KITTI.glob("*.png")):
         img = read_image(path)
         h, w = img.shape[:2]
         small = torch.nn.functional.interpolate(torch.from_numpy(img).permute(2, 0, 1)[None].float(),
                                                 size=(round(h * 384 / w), 384), mode="area")[0].permute(1, 2, 0)
-        disp = 1.0 / predict_depth(model, [small.round().byte().numpy()])[0]
+        rgb = small.round().byte().numpy()
+        depth = predict_depth(model, [rgb])[0]
+        disp = 1.0 / depth
         fifth = disp.shape[0] // 5
         wins += disp[-fifth:].mean() > disp[:fifth].mean()
         total += 1
-    return {"bottom_nearer": int(wins), "frames": total}
+        lo, hi = np.percentile(disp, [2, 98])
+        rows.append(np.concatenate([rgb, colorize(depth, lo, hi)], axis=1))
+    width = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    cv2.imwrite(str(sheet), cv2.cvtColor(np.concatenate(rows), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return {"bottom_nearer": int(wins), "frames": total, "contact_sheet": str(sheet)}
 
 
-def speed(model, batch: int = 8, runs: int = 5) -> dict:
+def speed(model, batch: int = PriorConfig.batch_size, runs: int = 10) -> dict:
     x = [np.random.default_rng(k).integers(0, 255, (224, 384, 3), dtype=np.uint8) for k in range(batch)]
     predict_depth(model, x, batch)
     t0 = time.perf_counter()
     for _ in range(runs):
         predict_depth(model, x, batch)
     fps = batch * runs / (time.perf_counter() - t0)
-    return {"fps_384x224": fps}
+    return {"fps_384x224": fps, "batch": batch}
 
 
 def main():
@@ -93,9 +103,9 @@ def main():
     model, _ = load_prior(args.weights)
     results = {"speed": speed(model), "idle_rss_mb": base}
     results["inference_increase_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base
-    print(f"inference {results['speed']['fps_384x224']:.1f} frames/s at 384x224 (batch 8); model + batch raise the "
+    print(f"inference {results['speed']['fps_384x224']:.1f} frames/s at 384x224 (batch {results['speed']['batch']}); model + batch raise the "
           f"peak resident memory by {results['inference_increase_mb']:.0f} MB over the idle interpreter ({base:.0f} MB)")
-    results["kitti"] = kitti_ordering(model)
+    results["kitti"] = kitti_ordering(model, args.out / "kitti_contact_sheet.jpg")
     print(f"KITTI: bottom fifth nearer than top fifth on {results['kitti']}")
     results["accuracy"] = accuracy(args.weights, args.out, args.seeds)
     (args.out / "results.json").write_text(json.dumps(results, indent=1))

@@ -1,6 +1,7 @@
 """Run the pipeline on every real clip in ../shared/data/real and report how each ends.
 
-    python examples/run_real_clips.py --out runs/real --stop-after flow
+    python examples/run_real_clips.py --out runs/real                    # the whole pipeline
+    python examples/run_real_clips.py --out runs/real --stop-after flow  # preprocessing only
 
 A clip must either finish or stop with a clear one-line message: exit code 3 when structure
 from motion cannot explain it, 2 when the input is not a clip (e.g. frames of different sizes).
@@ -26,7 +27,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--real", type=Path, default=REAL)
     ap.add_argument("--out", type=Path, default=Path("runs/real"))
-    ap.add_argument("--stop-after", default="flow")
+    ap.add_argument("--stop-after", default=None, help="last stage (default: all)")
     ap.add_argument("--timeout", type=float, default=900)
     args = ap.parse_args()
     if not args.real.is_dir():
@@ -36,13 +37,15 @@ def main() -> int:
     for clip in clips(args.real):
         t0 = time.time()
         cmd = [sys.executable, "-m", "cvd.cli", "process", str(clip), "--out", str(args.out / clip.stem),
-               "--overwrite", "--quiet", "--stop-after", args.stop_after]
+               "--overwrite", "--quiet"] + (["--stop-after", args.stop_after] if args.stop_after else [])
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
             code, err = p.returncode, p.stderr
         except subprocess.TimeoutExpired:
             code, err = "timeout", ""
         lines = [line for line in err.splitlines() if line.startswith(("cvd:", "hint:"))]
+        if code == 0:
+            lines = [line.strip() for line in p.stdout.splitlines() if line.strip().startswith(("frames", "loss"))]
         ok = code == 0 or (code in (2, 3) and err.startswith("cvd: error:") and "Traceback" not in err)
         bad += not ok
         print(f"{clip.name:18s} exit {code}  {time.time() - t0:6.1f} s  {'ok' if ok else 'FAILED'}  {' | '.join(lines)}",

@@ -122,3 +122,34 @@ def test_bad_inputs(clip_run, tmp_path):
         apply_settings(ProcessConfig(), {"finetune": {"epochs": "many"}}, "test")
     assert {"default", "paper"} <= set(preset_names())
     assert load_preset("paper").finetune.epochs == 20
+
+
+def test_cli_reuses_the_run_and_prints_a_summary(clip_run):
+    import subprocess
+    import sys
+
+    import cvd
+
+    gt, result = clip_run
+    assert cvd.process is process  # the Python API is the pipeline's entry point
+    p = subprocess.run([sys.executable, "-m", "cvd.cli", "process", str(gt.frames_dir), "--out", str(result.out),
+                        "--preset", "default", "--warm-start-steps", "60", "--epochs", "2", "--resolution", "0.5",
+                        "--threads", "2", "--resume", "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "cvd process: complete" in p.stdout and "loss" in p.stdout and "pointcloud.ply" in p.stdout
+
+
+def test_prior_is_aligned_to_the_sfm_scale(clip_run):
+    from cvd.prior import PriorDepth, sparse_depth_samples
+    from cvd.sfm import Reconstruction
+
+    gt, result = clip_run
+    rec = Reconstruction.load(result.out / "work" / "sfm")
+    prior = PriorDepth.load(result.out / "work" / "prior")
+    ratios = []
+    for k, d in enumerate(prior.depth):
+        uv, z = sparse_depth_samples(rec, k)
+        ratios.append(np.median(z / d[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]))
+    assert abs(np.median(ratios) - 1) < 0.05  # one clip-wide scale: the median frame is aligned ...
+    assert prior.summary["frames_with_scale"] == len(prior.depth)  # ... and every frame sees enough points

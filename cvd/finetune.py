@@ -35,7 +35,7 @@ from tqdm import tqdm
 from .cache import StageDir, fingerprint
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .flow import FlowStore
-from .geometry import rescale_intrinsics, sample, triangulate_flow
+from .geometry import pixel_grid, rescale_intrinsics, sample, triangulate_flow
 from .losses import edge_aware_smoothness, geometric_pair_losses
 from .models.pydnet import disparity_to_depth
 from .models.weights import save_weights
@@ -56,9 +56,9 @@ class FinetuneConfig:
     the paper); min_valid_fraction: pairs with less valid flow are dropped;
     warm_start_steps: steps fitting the triangulated depth before the epochs
     (0: start from the prior); warm_start_batch: frames per warm-start step;
-    min_parallax_deg / min_views / max_spread: which triangulated pixels are
-    trusted (parallax per pair, pairs per pixel, spread of their depths around
-    the median); prior_weight: warm-start weight of prior pixels;
+    min_parallax_deg / min_views / max_spread / triangulation_max_gap: which
+    triangulated pixels are trusted (parallax per pair, estimates per pixel,
+    spread of their depths around the median, largest pair gap used); prior_weight: warm-start weight of prior pixels;
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
     grad_clip: gradient-norm limit (0: off); diverge_factor: stop when an epoch's loss
@@ -75,6 +75,7 @@ class FinetuneConfig:
     warm_start_steps: int = 300
     warm_start_batch: int = 4
     min_parallax_deg: float = 0.3
+    triangulation_max_gap: int = 8
     min_views: int = 2
     max_spread: float = 0.1
     prior_weight: float = 0.1
@@ -192,26 +193,56 @@ def smoothness_loss(depth: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
     return edge_aware_smoothness((disp / disp.mean(dim=(1, 2), keepdim=True))[:, None], images)
 
 
+def _combine(estimates: list[torch.Tensor], cfg: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel median of a frame's (H, W) depth estimates (NaN = none) and the trusted mask:
+    at least ``min_views`` estimates within ``max_spread`` of the median."""
+    stack = torch.stack(estimates)
+    med = stack.nanmedian(0).values
+    agree = ((stack - med).abs() <= cfg.max_spread * med).sum(0)
+    return med, (agree >= min(cfg.min_views, len(estimates))) & torch.isfinite(med)
+
+
 @torch.no_grad()
 def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """(N, H, W) per-pixel median depth over a frame's pairs, and the mask of trusted pixels."""
+    """(N, H, W) depth triangulated from the flow of each frame's pairs, and the trusted mask.
+
+    Each pair up to ``triangulation_max_gap`` gives an estimate per pixel with at least
+    ``min_parallax_deg`` of parallax. In the hierarchy only every 2^k-th frame has pairs at
+    gap 2^(k+1), so the first pass's trusted depth of every frame j is then moved along the
+    flow into each frame i paired with it, as one more estimate for i. The median over all
+    estimates is the target where trusted, the scaled prior elsewhere.
+    """
     N = len(clip.images)
-    estimates: list[list[torch.Tensor]] = [[] for _ in range(N)]
+    H, W = clip.prior.shape[-2:]
+    nan = torch.full((H, W), float("nan"), device=clip.images.device)
+    direct: list[list[torch.Tensor]] = [[] for _ in range(N)]
+    links = []  # (a, b, row): flow row from frame a to frame b
     for p, (i, j) in enumerate(clip.pairs):
+        if j - i > cfg.triangulation_max_gap:
+            continue
         for d, (a, b) in enumerate(((i, j), (j, i))):
             T = (clip.poses[b] @ torch.linalg.inv(clip.poses[a]))[None]
             depth, parallax = triangulate_flow(clip.flows[2 * p + d][None].float(), clip.K[a][None], clip.K[b][None], T)
-            ok = clip.masks[2 * p + d][None] & (parallax >= cfg.min_parallax_deg) & (depth > 0)
-            estimates[a].append(torch.where(ok, depth, torch.full_like(depth, float("nan")))[0])
+            ok = clip.masks[2 * p + d] & (parallax[0] >= cfg.min_parallax_deg) & (depth[0] > 0)
+            direct[a].append(torch.where(ok, depth[0], nan))
+            links.append((a, b, 2 * p + d))
+    first = [_combine(e or [nan], cfg) for e in direct]
+    moved: list[list[torch.Tensor]] = [[] for _ in range(N)]
+    grid = pixel_grid(H, W, clip.images.device)
+    for a, b, row in links:
+        med_b, trusted_b = first[b]
+        target = grid + clip.flows[row].float()
+        at = lambda m: sample(m[None, None].float(), target[None], mode="nearest")[0, 0]
+        d_b = at(torch.where(trusted_b, med_b, 0.0))
+        rays = torch.cat([target, torch.ones_like(target[..., :1])], -1) @ torch.linalg.inv(clip.K[b]).T
+        a_from_b = clip.poses[a] @ torch.linalg.inv(clip.poses[b])
+        z = (d_b[..., None] * rays) @ a_from_b[2, :3] + a_from_b[2, 3]
+        ok = clip.masks[row] & (at(trusted_b) > 0.5) & (d_b > 0) & (z > 0)
+        moved[a].append(torch.where(ok, z, nan))
     target = clip.prior.clone()
     trusted = torch.zeros_like(target, dtype=torch.bool)
     for k in range(N):
-        if not estimates[k]:
-            continue
-        stack = torch.stack(estimates[k])
-        med = stack.nanmedian(0).values
-        agree = ((stack - med).abs() <= cfg.max_spread * med).sum(0)
-        ok = (agree >= min(cfg.min_views, len(estimates[k]))) & torch.isfinite(med)
+        med, ok = _combine(direct[k] + moved[k] or [nan], cfg)
         target[k] = torch.where(ok, med, target[k])
         trusted[k] = ok
     return target, trusted

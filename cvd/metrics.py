@@ -16,7 +16,7 @@ import torch
 
 from . import geometry
 from .errors import CvdError
-from .result import Cameras, ResultFolder
+from .result import ResultFolder
 
 CONSISTENCY_GAPS = (1, 4, 16)
 VISIBILITY_TOL = 0.02

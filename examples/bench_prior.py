@@ -47,7 +47,6 @@ def accuracy(weights: Path, out: Path, seeds: list[int]) -> list[dict]:
                 cvd("synth", gt, "--scene", scene, "--frames", 60, "--seed", seed, "--overwrite", "--quiet")
             cvd("predict", gt / "frames", "--out", pred, "--weights", weights, "--overwrite", "--quiet")
             m = evaluate(pred, gt)
-            preds = [ResultFolder(pred).read_depth(f.name) for f in ResultFolder(pred).read_cameras().frames]
             gts = [ResultFolder(gt).read_depth(f.name) for f in ResultFolder(gt).read_cameras().frames]
             g = np.concatenate([x[x > 0] for x in gts])
             const = float(np.mean(np.abs(np.median(g) - g) / g))

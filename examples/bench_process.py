@@ -2,6 +2,7 @@
 
     python examples/bench_process.py --out runs/bench_process --clips room:501 orbit:502 street:503
     python examples/bench_process.py --clips room:504 --frames 100 --presets default   # the 100-frame timing
+    python examples/bench_process.py --reuse    # rebuild the table from the complete runs already in OUT
 
 Each clip is rendered with ``cvd synth`` (static scene, 640x360 by default) and processed with
 ``cvd process --preset P`` in a subprocess, so peak memory is that run's own. The first preset
@@ -56,17 +57,20 @@ def run_clip(scene: str, seed: int, args) -> list[dict]:
     rows, first = [], None
     for preset in args.presets:
         out = root / preset
-        if first is not None:  # reuse the first run's preprocessing
-            if out.exists():
-                shutil.rmtree(out)
-            for stage in PREPROCESSING:
-                shutil.copytree(first / "work" / stage, out / "work" / stage)
-        cmd = [sys.executable, "-m", "cvd.cli", "process", str(gt / "frames"), "--out", str(out), "--preset", preset,
-               "--quiet", "--resume" if first is not None else "--overwrite", *args.process_args.split()]
-        p = subprocess.run(cmd, capture_output=True, text=True)
-        row = {"clip": root.name, "scene": scene, "seed": seed, "preset": preset, "exit": p.returncode}
-        if p.returncode:
-            row["error"] = (p.stderr.strip().splitlines() or ["?"])[0]
+        code, err = 0, ""
+        if not (args.reuse and ResultFolder(out).is_complete()):
+            if first is not None:  # reuse the first run's preprocessing
+                if out.exists():
+                    shutil.rmtree(out)
+                for stage in PREPROCESSING:
+                    shutil.copytree(first / "work" / stage, out / "work" / stage)
+            cmd = [sys.executable, "-m", "cvd.cli", "process", str(gt / "frames"), "--out", str(out), "--preset", preset,
+                   "--quiet", "--resume" if first is not None else "--overwrite", *args.process_args.split()]
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            code, err = p.returncode, p.stderr
+        row = {"clip": root.name, "scene": scene, "seed": seed, "preset": preset, "exit": code}
+        if code:
+            row["error"] = (err.strip().splitlines() or ["?"])[0]
             rows.append(row)
             continue
         report = json.loads((out / "report.json").read_text())
@@ -95,6 +99,7 @@ def main():
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--size", default="640x360")
     ap.add_argument("--process-args", default="", help='extra cvd process options, e.g. "--threads 2"')
+    ap.add_argument("--reuse", action="store_true", help="score complete runs already in OUT instead of rerunning them")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "results.json"

@@ -210,7 +210,8 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     ``min_parallax_deg`` of parallax. In the hierarchy only every 2^k-th frame has pairs at
     gap 2^(k+1), so the first pass's trusted depth of every frame j is then moved along the
     flow into each frame i paired with it, as one more estimate for i. The median over all
-    estimates is the target where trusted, the scaled prior elsewhere.
+    estimates is the target where trusted; elsewhere the prior, fitted per frame to it
+    (:func:`fit_inverse_depth`).
     """
     N = len(clip.images)
     H, W = clip.prior.shape[-2:]
@@ -243,9 +244,25 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     trusted = torch.zeros_like(target, dtype=torch.bool)
     for k in range(N):
         med, ok = _combine(direct[k] + moved[k] or [nan], cfg)
-        target[k] = torch.where(ok, med, target[k])
+        target[k] = torch.where(ok, med, fit_inverse_depth(clip.prior[k], med, ok))
         trusted[k] = ok
     return target, trusted
+
+
+def fit_inverse_depth(prior: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, min_pixels: int = 100) -> torch.Tensor:
+    """The prior (H, W) mapped by the least-squares affine fit 1/D = a / prior + b to ``depth`` on
+    ``mask`` (a scale and a shift in disparity, as for relative-depth networks), so that it
+    continues the triangulated depth where there is none; the prior unchanged when the fit
+    has too few pixels or is not increasing."""
+    if mask.sum() < min_pixels:
+        return prior
+    x, y = 1.0 / prior[mask], 1.0 / depth[mask]
+    A = torch.stack([x, torch.ones_like(x)], 1)
+    a, b = torch.linalg.lstsq(A, y[:, None]).solution[:, 0]
+    if a <= 0:
+        return prior
+    inv = a / prior + b
+    return torch.where(inv > 0, 1.0 / inv.clamp_min(1e-6), prior.amax())
 
 
 def _evaluate(model, clip: ClipTensors, scale: float, cfg: FinetuneConfig) -> dict:

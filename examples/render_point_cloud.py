@@ -2,7 +2,7 @@
 
     python examples/render_point_cloud.py runs/example --out runs/example/pointcloud.png
 
-The virtual camera sits behind and above the clip's middle camera, looking along its optical
+The virtual camera sits behind, above and to the right of the clip's middle camera, looking along its optical
 axis, so the cloud is seen from a little outside the recorded path. Needs the Debian packages
 libvulkan1 mesa-vulkan-drivers libegl1 libgl1 (see the README's set-up).
 """
@@ -25,6 +25,7 @@ def main():
     ap.add_argument("--out", type=Path, default=None, help="PNG path (default: RESULT/pointcloud.png)")
     ap.add_argument("--size", default="960x540")
     ap.add_argument("--back", type=float, default=0.6, help="how far behind the camera, in median depths")
+    ap.add_argument("--side", type=float, default=0.5, help="how far to its right, in median depths")
     args = ap.parse_args()
     res = ResultFolder(args.result).require()
     cloud = o3d.io.read_point_cloud(str(res.root / "pointcloud.ply"))
@@ -32,9 +33,9 @@ def main():
     cam = cams.frames[len(cams.frames) // 2]
     R, t = cam.cam_from_world[:3, :3], cam.cam_from_world[:3, 3]
     centre = -R.T @ t
-    forward, down = R.T @ np.array([0, 0, 1.0]), R.T @ np.array([0, 1.0, 0])
+    forward, down, right = R.T @ np.array([0, 0, 1.0]), R.T @ np.array([0, 1.0, 0]), R.T @ np.array([1.0, 0, 0])
     depth = float(np.median(res.read_depth(cam.name)))
-    eye = centre - args.back * depth * forward - 0.3 * depth * down
+    eye = centre - args.back * depth * forward - 0.3 * depth * down + args.side * depth * right
     w, h = (int(v) for v in args.size.split("x"))
     renderer = rendering.OffscreenRenderer(w, h)
     material = rendering.MaterialRecord()

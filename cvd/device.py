@@ -10,9 +10,11 @@ DEVICES = ("auto", "cpu", "cuda")
 
 
 def select_device(name: str = "auto", threads: int = 0) -> torch.device:
-    """``auto`` uses CUDA when present; ``threads`` > 0 caps CPU threads."""
+    """``auto`` uses CUDA when present; ``threads`` > 0 caps CPU threads. Denormal floats are
+    flushed to zero: a saturated sigmoid otherwise slows CPU training several-fold."""
     if threads > 0:
         torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
     if name not in DEVICES:
         raise CvdError(f"unknown device {name!r}", hint=f"choose one of {', '.join(DEVICES)}")
     if name == "cuda" and not torch.cuda.is_available():

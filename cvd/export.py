@@ -74,6 +74,8 @@ def fuse_point_cloud(depth: np.ndarray, images: list[np.ndarray], cameras: Camer
     cloud.points = o3d.utility.Vector3dVector(np.concatenate(pts).astype(np.float64))
     cloud.colors = o3d.utility.Vector3dVector(np.concatenate(cols).astype(np.float64))
     voxel = cfg.voxel_size if cfg.voxel_size is not None else float(np.median(valid)) / 256
+    extent = float(np.max(cloud.get_max_bound() - cloud.get_min_bound()))
+    voxel = max(voxel, extent / 2**20)  # Open3D refuses grids of more than ~2^21 cells a side
     cloud = cloud.voxel_down_sample(voxel)
     if cfg.outlier_neighbors > 0 and len(cloud.points) > cfg.outlier_neighbors:
         cloud, _ = cloud.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std)

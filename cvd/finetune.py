@@ -37,7 +37,7 @@ from .errors import EXIT_RECONSTRUCTION, CvdError
 from .flow import FlowStore
 from .geometry import pixel_grid, rescale_intrinsics, sample, triangulate_flow
 from .losses import edge_aware_smoothness, geometric_pair_losses
-from .models.pydnet import disparity_to_depth
+from .models.pydnet import MAX_DISP, MIN_DISP, disparity_to_depth
 from .models.weights import save_weights
 from .prior import PriorConfig, PriorDepth, load_prior, sparse_depth_samples
 from .result import read_image, read_json
@@ -62,7 +62,9 @@ class FinetuneConfig:
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
     grad_clip: gradient-norm limit (0: off); diverge_factor: stop when an epoch's loss
-    exceeds this times the starting loss."""
+    exceeds this times the starting loss; max_saturated: stop when more than this share
+    of the depth sits at the network's bounds (the degenerate all-far solution, where the
+    disparity loss vanishes)."""
 
     epochs: int = 3
     lr: float = 1e-4
@@ -83,6 +85,7 @@ class FinetuneConfig:
     smoothness_weight: float = 0.0
     grad_clip: float = 1.0
     diverge_factor: float = 10.0
+    max_saturated: float = 0.5
     seed: int = 0
 
     def validate(self) -> None:
@@ -157,6 +160,12 @@ class ClipTensors:
         src = [self.pairs[p][d] for p in pair_ids for d in (0, 1)]
         dst = [self.pairs[p][1 - d] for p in pair_ids for d in (0, 1)]
         return {"src": src, "dst": dst, "flow": self.flows[rows].float(), "mask": self.masks[rows]}
+
+
+def saturated_share(depth: torch.Tensor, scale: float) -> float:
+    """Share of (B, H, W) depth within 5 % of the bounds of ``scale * disparity_to_depth``."""
+    near, far = scale / (MIN_DISP + (MAX_DISP - MIN_DISP)), scale / MIN_DISP
+    return float(((depth > 0.95 * far) | (depth < 1.05 * near)).float().mean())
 
 
 def _depth(model, images: torch.Tensor, scale: float) -> torch.Tensor:
@@ -380,7 +389,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
                disable=not progress)
     while done < cfg.epochs:
         order = rng.permutation(P)
-        sums = {"spatial": 0.0, "disparity": 0.0, "anchor": 0.0, "smoothness": 0.0}
+        sums = {"spatial": 0.0, "disparity": 0.0, "anchor": 0.0, "smoothness": 0.0, "saturated": 0.0}
         for s in range(steps_per_epoch):
             ids = [int(p) for p in order[s * cfg.pairs_per_batch:(s + 1) * cfg.pairs_per_batch]]
             batch = clip.pair_batch(ids)
@@ -400,6 +409,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             _step(loss, opt, params, cfg, f"in epoch {done + 1}")
             for name, value in terms.items():
                 sums[name] += value.item() / steps_per_epoch
+            sums["saturated"] += saturated_share(depth.detach(), scale) / steps_per_epoch
             bar.set_postfix(spatial=f"{spatial.item():.3f}", disparity=f"{disparity.item():.3f}")
             bar.update(1)
         done += 1
@@ -408,6 +418,9 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         if epoch_total > cfg.diverge_factor * max(initial["total"], 1e-6):
             raise _diverged(f"epoch {done} loss {epoch_total:.3g} is over {cfg.diverge_factor:g}x "
                             f"the starting {initial['total']:.3g}")
+        if sums["saturated"] > cfg.max_saturated:
+            raise _diverged(f"in epoch {done} {100 * sums['saturated']:.0f} % of the depth sits at the network's "
+                            "bounds (the degenerate all-far solution)")
         _save_checkpoint(ckpt_path, key, model, opt, "epochs", done, history)
     bar.close()
     final = _evaluate(model, clip, scale, cfg)

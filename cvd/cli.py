@@ -116,6 +116,9 @@ def _cmd_process(args) -> int:
     return 0
 
 
+LOW_TRIANGULATED = 0.3  # warn below this share of triangulated pixels (measured: rendered clips 0.64-0.98)
+
+
 def summary_text(r: dict, out: Path) -> str:
     """The one-screen summary printed at the end of ``cvd process``."""
     st = r["stages"]
@@ -127,6 +130,10 @@ def summary_text(r: dict, out: Path) -> str:
     if "finetune" in st:
         ft = st["finetune"]
         lines.append(f"  pairs       {ft['pairs']} used, {ft['pairs_dropped']} dropped (too little valid flow)")
+        warm = [h for h in ft["history"] if h["phase"] == "warm_start"]
+        if warm and warm[0]["triangulated_fraction"] < LOW_TRIANGULATED:
+            lines.append(f"  warning     only {100 * warm[0]['triangulated_fraction']:.0f} % of the pixels could be triangulated "
+                         "from the flow (little parallax or mostly moving content); the depth elsewhere rests on the prior")
         lines.append(f"  loss        {ft['initial']['total']:.4f} (prior) -> {ft['final']['total']:.4f} "
                      f"(spatial {ft['initial']['spatial']:.3f} -> {ft['final']['spatial']:.3f} px, "
                      f"disparity {ft['initial']['disparity']:.3f} -> {ft['final']['disparity']:.3f})")

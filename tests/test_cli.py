@@ -54,3 +54,20 @@ def test_bad_inputs_give_exit_2_without_traceback(tmp_path):
                        words="input not found")
     assert_clean_error(run_cvd("process", bad, "--out", tmp_path / "o", "--stop-after", "flow", "--intrinsics", "1,2"),
                        words="fx,fy,cx,cy")
+
+
+def test_summary_warns_when_little_can_be_triangulated():
+    from pathlib import Path
+
+    from cvd.cli import summary_text
+
+    losses = {"total": 1.0, "spatial": 1.0, "disparity": 1.0}
+    report = {"status": "complete", "stopped_after": None, "total_seconds": 1.0, "seconds": {"frames": 1.0},
+              "peak_rss_mb": {"frames": 1.0},
+              "stages": {"frames": {"frames": 9, "depth_size": [64, 36]},
+                         "sfm": {"registered": 9, "points": 100},
+                         "finetune": {"pairs": 3, "pairs_dropped": 0, "initial": losses, "final": losses,
+                                      "history": [{"phase": "warm_start", "triangulated_fraction": 0.14}]}}}
+    assert "only 14 % of the pixels" in summary_text(report, Path("out"))
+    report["stages"]["finetune"]["history"][0]["triangulated_fraction"] = 0.9
+    assert "warning" not in summary_text(report, Path("out"))

@@ -35,7 +35,8 @@ from tqdm import tqdm
 from .cache import StageDir, fingerprint
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .flow import FlowStore
-from .geometry import pixel_grid, rescale_intrinsics, sample, triangulate_flow
+from .geometry import (pixel_grid, relative_pose, rescale_intrinsics, sample, transform_points, triangulate_flow,
+                       unproject_pixels)
 from .losses import edge_aware_smoothness, geometric_pair_losses
 from .models.pydnet import MAX_DISP, MIN_DISP, disparity_to_depth
 from .models.weights import save_weights
@@ -147,8 +148,8 @@ class ClipTensors:
                            code=EXIT_RECONSTRUCTION)
         self.flows = torch.stack(flows).to(device)  # (2P, H, W, 2): pair p is i->j at 2p, j->i at 2p+1
         self.masks = torch.stack(masks).to(device)
-        self.sparse = []
-        for k in range(len(cams.frames)):
+        self.sparse = []  # per frame (uv, z) of its SfM points, for the anchor term only
+        for k in range(len(cams.frames) if cfg.anchor_weight > 0 else 0):
             uv, z = sparse_depth_samples(rec, k)
             uv = uv * np.float32([sx, sy]) + np.float32([0.5 * sx - 0.5, 0.5 * sy - 0.5])
             self.sparse.append((torch.tensor(uv, dtype=torch.float32, device=device),
@@ -244,9 +245,8 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
         target = grid + clip.flows[row].float()
         at = lambda m: sample(m[None, None].float(), target[None], mode="nearest")[0, 0]
         d_b = at(torch.where(trusted_b, med_b, 0.0))
-        rays = torch.cat([target, torch.ones_like(target[..., :1])], -1) @ torch.linalg.inv(clip.K[b]).T
-        a_from_b = clip.poses[a] @ torch.linalg.inv(clip.poses[b])
-        z = (d_b[..., None] * rays) @ a_from_b[2, :3] + a_from_b[2, 3]
+        a_from_b = relative_pose(clip.poses[b][None], clip.poses[a][None])
+        z = transform_points(a_from_b, unproject_pixels(target[None], d_b[None], clip.K[b][None]))[0, ..., 2]
         ok = clip.masks[row] & (at(trusted_b) > 0.5) & (d_b > 0) & (z > 0)
         moved[a].append(torch.where(ok, z, nan))
     target = clip.prior.clone()
@@ -274,12 +274,19 @@ def fit_inverse_depth(prior: torch.Tensor, depth: torch.Tensor, mask: torch.Tens
     return torch.where(inv > 0, 1.0 / inv.clamp_min(1e-6), prior.amax())
 
 
+@torch.no_grad()
+def _predict_all(model, clip: ClipTensors, scale: float) -> torch.Tensor:
+    """(N, H, W) depth of every frame at working resolution, 4 frames a pass, in eval mode."""
+    model.eval()
+    depth = torch.cat([_depth(model, clip.images[k:k + 4], scale) for k in range(0, len(clip.images), 4)])
+    model.train()
+    return depth
+
+
 def _evaluate(model, clip: ClipTensors, scale: float, cfg: FinetuneConfig) -> dict:
     """Mean spatial and disparity loss over all kept pairs (no gradients)."""
+    depth = _predict_all(model, clip, scale)
     with torch.no_grad():
-        model.eval()
-        depth = torch.cat([_depth(model, clip.images[k:k + 4], scale) for k in range(0, len(clip.images), 4)])
-        model.train()
         index = {k: k for k in range(len(depth))}
         sp, di = [], []
         for start in range(0, len(clip.pairs), 16):
@@ -426,14 +433,11 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     final = _evaluate(model, clip, scale, cfg)
     history.append({"phase": "final", "losses": final})
 
-    model.eval()
-    with torch.no_grad():
-        size = (rec.cameras.height, rec.cameras.width)
-        depth = []
-        for k in range(0, len(clip.images), 4):
-            d = _depth(model, clip.images[k:k + 4], scale)[:, None]
-            depth.append(F.interpolate(d, size=size, mode="bilinear", align_corners=False)[:, 0] if d.shape[-2:] != size else d[:, 0])
-        depth = torch.cat(depth).cpu().numpy().astype(np.float32)
+    depth = _predict_all(model, clip, scale)[:, None]
+    size = (rec.cameras.height, rec.cameras.width)
+    if depth.shape[-2:] != size:
+        depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
+    depth = depth[:, 0].cpu().numpy().astype(np.float32)
     np.save(stage.path / "depth.npy", depth)
     save_weights(model, stage.path / "weights.safetensors", {"architecture": "PyDNet", "finetuned_on": str(rec.root)})
     ckpt_path.unlink(missing_ok=True)

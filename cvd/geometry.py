@@ -22,22 +22,26 @@ def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tor
     return torch.stack([x, y], dim=-1)
 
 
-def unproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Back-project every pixel.
+def unproject_pixels(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Back-project pixel coordinates at given depths.
 
     Args:
-        depth: (B, H, W) z-depth.
-        K: (B, 3, 3) intrinsics.
+        uv: (B, ..., 2) pixel coordinates; depth: (B, ...) z-depth; K: (B, 3, 3) intrinsics.
     Returns:
-        (B, H, W, 3) points in the camera frame.
+        (B, ..., 3) points in the camera frame.
     """
-    B, H, W = depth.shape
-    uv = pixel_grid(H, W, depth.device, depth.dtype)
-    fx, fy = K[:, 0, 0].view(B, 1, 1), K[:, 1, 1].view(B, 1, 1)
-    cx, cy = K[:, 0, 2].view(B, 1, 1), K[:, 1, 2].view(B, 1, 1)
+    shape = (K.shape[0],) + (1,) * (depth.dim() - 1)
+    fx, fy = K[:, 0, 0].view(shape), K[:, 1, 1].view(shape)
+    cx, cy = K[:, 0, 2].view(shape), K[:, 1, 2].view(shape)
     x = (uv[..., 0] - cx) / fx * depth
     y = (uv[..., 1] - cy) / fy * depth
     return torch.stack([x, y, depth], dim=-1)
+
+
+def unproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Back-project every pixel of (B, H, W) depth with (B, 3, 3) K; returns (B, H, W, 3) camera points."""
+    B, H, W = depth.shape
+    return unproject_pixels(pixel_grid(H, W, depth.device, depth.dtype).expand(B, H, W, 2), depth, K)
 
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -158,9 +162,8 @@ def triangulate_flow(
         depth: (B, H, W) (<= 0 where the geometry is degenerate); parallax: (B, H, W) degrees.
     """
     B, H, W = flow_ij.shape[:3]
-    grid = pixel_grid(H, W, flow_ij.device, flow_ij.dtype)
-    ones = torch.ones_like(grid[..., :1])
-    rays = torch.cat([grid, ones], -1).reshape(1, -1, 3) @ torch.linalg.inv(K_i).transpose(1, 2)  # (B, N, 3)
+    grid = pixel_grid(H, W, flow_ij.device, flow_ij.dtype).expand(B, H, W, 2)
+    rays = unproject_pixels(grid, torch.ones_like(grid[..., 0]), K_i).reshape(B, -1, 3)  # z = 1
     rays_j = rays @ j_from_i[:, :3, :3].transpose(1, 2)
     a = rays_j @ K_j.transpose(1, 2)
     b = (K_j @ j_from_i[:, :3, 3:])[:, None, :, 0]  # (B, 1, 3)

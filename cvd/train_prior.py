@@ -115,7 +115,31 @@ def _read_depth(path: Path, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(np.where(np.isfinite(depth), depth, 0), size, interpolation=cv2.INTER_NEAREST)
 
 
-class RgbdViews:
+def held_out_split(items: list, split: str) -> list:
+    """The training or validation share of a sorted list: the last ``HELD_OUT`` share (at least one item) is held out."""
+    cut = max(1, min(len(items) - 1, int(len(items) * (1 - HELD_OUT))))
+    return items[:cut] if split == "train" else items[cut:]
+
+
+class _FolderSource:
+    """A seedable sampler over a list of files; its state is the random generator's."""
+
+    def __init__(self, items: list, seed: int, width: int, height: int):
+        self.items = items
+        self.rng = np.random.default_rng(seed)
+        self.size = (width, height)
+
+    def state(self) -> dict:
+        return {"rng": self.rng.bit_generator.state}
+
+    def load_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
+
+    def _picks(self, n: int, augment: bool) -> np.ndarray:
+        return self.rng.integers(len(self.items), size=n) if augment else np.arange(n) % len(self.items)
+
+
+class RgbdViews(_FolderSource):
     """Image + depth pairs from a folder: ``DIR/frames`` or ``DIR/rgb`` (png/jpg) and ``DIR/depth``
     (.npy in any unit, or 16-bit .png in millimetres) with matching names -- a cvd result folder
     qualifies. The last ``HELD_OUT`` share of the names (sorted) is the validation split."""
@@ -129,23 +153,12 @@ class RgbdViews:
         if len(names) < 2:
             raise CvdError(f"{root} holds {len(names)} image/depth pairs",
                            hint="expected DIR/frames (or DIR/rgb) and DIR/depth with matching file names")
-        cut = max(1, min(len(names) - 1, int(len(names) * (1 - HELD_OUT))))  # at least one held out
-        names = names[:cut] if split == "train" else names[cut:]
-        self.items = [(images[n], depths[n]) for n in names]
-        self.rng = np.random.default_rng(seed)
-        self.size = (width, height)
-
-    def state(self) -> dict:
-        return {"rng": self.rng.bit_generator.state}
-
-    def load_state(self, state: dict) -> None:
-        self.rng.bit_generator.state = state["rng"]
+        super().__init__([(images[n], depths[n]) for n in held_out_split(names, split)], seed, width, height)
 
     def batch(self, n: int, augment: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """(n, 3, H, W) images and (n, H, W) depths; half are flipped left-right when augmenting."""
-        picks = self.rng.integers(len(self.items), size=n) if augment else np.arange(n) % len(self.items)
         imgs, depths = [], []
-        for k in picks:
+        for k in self._picks(n, augment):
             rgb, depth = _read_rgb(self.items[k][0], self.size), _read_depth(self.items[k][1], self.size)
             if augment:
                 rgb = augment_colour([rgb], self.rng)[0]
@@ -156,7 +169,7 @@ class RgbdViews:
         return _to_batch(imgs), torch.from_numpy(np.stack(depths))
 
 
-class StereoPairs:
+class StereoPairs(_FolderSource):
     """Rectified stereo pairs in the KITTI raw layout: every ``image_02/data/NAME`` under DIR with a
     matching ``image_03/data/NAME`` (left, right). Drives are split by name: the last ``HELD_OUT``
     share of the pairs (sorted by path) is the validation split."""
@@ -171,18 +184,12 @@ class StereoPairs:
         if len(pairs) < 2:
             raise CvdError(f"{root} holds {len(pairs)} stereo pairs",
                            hint="expected the KITTI raw layout: .../image_02/data/*.png with .../image_03/data/*.png")
-        cut = max(1, min(len(pairs) - 1, int(len(pairs) * (1 - HELD_OUT))))  # at least one held out
-        self.items = pairs[:cut] if split == "train" else pairs[cut:]
-        self.rng = np.random.default_rng(seed)
-        self.size = (width, height)
-
-    state, load_state = RgbdViews.state, RgbdViews.load_state
+        super().__init__(held_out_split(pairs, split), seed, width, height)
 
     def batch(self, n: int, augment: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """(n, 3, H, W) left and right images. A flipped pair swaps sides (Monodepth), so it stays a left/right pair."""
-        picks = self.rng.integers(len(self.items), size=n) if augment else np.arange(n) % len(self.items)
         lefts, rights = [], []
-        for k in picks:
+        for k in self._picks(n, augment):
             left, right = (_read_rgb(p, self.size) for p in self.items[k])
             if augment:
                 left, right = augment_colour([left, right], self.rng)
@@ -371,13 +378,13 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     cfg.validate()
     device = select_device(cfg.device, cfg.threads)
     torch.manual_seed(cfg.seed)
+    stream = _training_stream(cfg)  # bad data folders fail here, before OUT is created
     cfg.out.mkdir(parents=True, exist_ok=True)
     ckpt_path = cfg.out / "checkpoint.pt"
     model = PyDNet().to(device, memory_format=torch.channels_last)  # 1.8x faster on CPU than NCHW
     if cfg.init:
         load_into(model, cfg.init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    stream = _training_stream(cfg)
     start, history = 0, []
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)

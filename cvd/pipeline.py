@@ -124,6 +124,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         raise CvdError(f"unknown stage {stop_after!r}", hint=f"choose one of {', '.join(STAGES)}")
     if not input_path.exists():
         raise CvdError(f"input not found: {input_path}", hint="pass a video file or a folder of images")
+    config.finetune.validate()  # the earlier stages check their own settings before they start
     result = ResultFolder(out)
     if result.is_complete() and not (overwrite or resume):
         raise CvdError(f"{out} already holds a complete result", hint="pass --overwrite to replace it or --resume to reuse it")

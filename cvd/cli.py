@@ -102,14 +102,24 @@ PROCESS_OPTIONS = {
 }
 
 
-def _cmd_process(args) -> int:
-    from .pipeline import load_preset, process
+def process_config(args):
+    """The ProcessConfig of a ``process`` / ``batch`` command line: the preset, then --set, then the options."""
+    from .pipeline import apply_settings, load_preset, parse_override
 
     config = load_preset(args.preset)
+    for text in args.set:
+        apply_settings(config, parse_override(text), f"--set {text}")
     for option, (section, name) in PROCESS_OPTIONS.items():
         value = getattr(args, option)
         if value is not None:
             setattr(getattr(config, section) if section else config, name, value)
+    return config
+
+
+def _cmd_process(args) -> int:
+    from .pipeline import process
+
+    config = process_config(args)
     result = process(args.input, args.out, config, stop_after=args.stop_after, overwrite=args.overwrite,
                      resume=args.resume, progress=not args.quiet)
     print(summary_text(result.report, result.out))
@@ -142,6 +152,59 @@ def summary_text(r: dict, out: Path) -> str:
     files = r.get("outputs", {"frames": "frames/", "cameras": "cameras.json"})
     lines.append(f"  results     {out}/: " + ", ".join(files.values()) + ", report.json")
     return "\n".join(lines)
+
+
+def _add_config_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="default", metavar="NAME|FILE",
+                   help="settings preset: a name in pipelines/ (see 'cvd presets') or a .toml file (default: default)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one preset setting, e.g. --set finetune.epochs=5 (repeatable; the value is TOML, "
+                        "bare words are strings; docs/presets.md lists every key); the options below win over --set")
+
+
+def _cmd_batch(args) -> int:
+    from .batch import BatchConfig, run_batch
+
+    cfg = BatchConfig(preset=args.preset, overrides=args.set, jobs=args.jobs, threads=args.threads,
+                      retry_failed=args.retry_failed, ray_address=args.ray)
+    summary = run_batch(args.in_dir, args.out, cfg, progress=not args.quiet)
+    counts = ", ".join(f"{v} {k}" for k, v in sorted(summary["counts"].items()))
+    print(f"cvd batch: {len(summary['clips'])} clips: {counts}; summary in {args.out / 'batch_summary.json'} and .csv")
+    return 0 if all(r["status"] in ("complete", "skipped") for r in summary["clips"]) else 1
+
+
+def _frame_range(text: str) -> tuple[int | None, int | None]:
+    start, sep, stop = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return (int(start) if start else None, int(stop) if stop else None)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP frame indices such as 0:30 or 10:, got {text!r}")
+
+
+def _cmd_export(args) -> int:
+    from .export import ExportConfig, GeometryExport, export_geometry
+
+    cfg = ExportConfig(max_depth=args.max_depth, voxel_size=args.voxel, point_stride=args.stride,
+                       outlier_neighbors=0 if args.no_outlier_removal else ExportConfig.outlier_neighbors)
+    req = GeometryExport(format=args.format, out=args.out, frames=args.frames, per_frame=args.per_frame,
+                         normals=args.normals, tsdf_voxel=args.tsdf_voxel, preview=args.preview)
+    written = export_geometry(args.result, req, cfg)
+    shown = written if len(written) <= 3 else written[:2] + [f"... {len(written) - 2} more"]
+    print("wrote " + ", ".join(map(str, shown)))
+    return 0
+
+
+def _cmd_presets(args) -> int:
+    from .pipeline import PRESET_DIR, preset_summaries
+
+    summaries = preset_summaries()
+    width = max(map(len, summaries))
+    for name, line in summaries.items():
+        print(f"{name:<{width}}  {line}")
+    print(f"(files in {PRESET_DIR}; use --preset NAME or --preset FILE.toml)")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -226,8 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "when its inputs and config are unchanged. Options override the preset.")
     p.add_argument("input", type=Path, help="video file (mp4, mov, avi, mkv, webm) or folder of jpg/png images")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--preset", default="default", metavar="NAME|FILE",
-                   help="settings preset: a name in pipelines/ (default, paper) or a .toml file (default: default)")
+    _add_config_options(p)
     p.add_argument("--stop-after", choices=list(STAGES), default=None, help="last stage to run (default: all)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
     p.add_argument("--resume", action="store_true",
@@ -246,9 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("structure from motion")
     g.add_argument("--camera-model", default=None,
                    choices=["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
-                   help="COLMAP camera model of the one shared camera (default: SIMPLE_RADIAL)")
+                   help="COLMAP camera model of the one shared camera; SIMPLE_RADIAL or OPENCV for lenses with "
+                        "visible distortion (action cameras) (default: SIMPLE_PINHOLE)")
     g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
-                   help="known pinhole intrinsics in input-frame pixels; kept fixed")
+                   help="known pinhole intrinsics in input-frame pixels; kept fixed (the global mapper then runs first)")
     g.add_argument("--mapper", choices=["incremental", "global"], default=None,
                    help="COLMAP mapper; the other one is tried when too few frames register (default: incremental)")
     g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default=None,
@@ -277,6 +340,54 @@ def build_parser() -> argparse.ArgumentParser:
                    help="point-cloud voxel size (SfM units; default: median depth / 256)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_process)
+
+    p = sub.add_parser("batch", help="process every clip under a folder",
+                       description="Run cvd process on every clip under IN_DIR (video files, and folders of "
+                                   "images), mirroring the layout under OUT_DIR. Rerunning skips clips that are "
+                                   "complete with the same settings and resumes interrupted ones; one failing clip "
+                                   "never stops the batch. OUT_DIR/batch_summary.json and .csv list every clip "
+                                   "(status, error, time, frames, consistency); OUT_DIR/logs/ has one log per clip. "
+                                   "Exit code 0 when every clip is complete, 1 when some failed.")
+    p.add_argument("in_dir", type=Path, help="folder to search for clips (recursively)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    _add_config_options(p)
+    p.add_argument("--jobs", type=int, default=1, help="clips processed at once on this machine (default: 1)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="threads per clip; 0 = the preset's, or else the cores divided by --jobs (default: 0)")
+    p.add_argument("--retry-failed", action="store_true", help="rerun clips that failed in an earlier run")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the clips as Ray tasks: on a private local instance (127.0.0.1, no dashboard) "
+                        "without ADDRESS, or on the cluster at ADDRESS (needs pip install 'cvd[ray]')")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_batch)
+
+    p = sub.add_parser("export", help="point clouds or a mesh from a result folder",
+                       description="Point clouds (fused over frames or one per frame) or a TSDF-fused triangle mesh "
+                                   "from the depth, frames and cameras of a result folder, written with Open3D; "
+                                   "optionally a PNG preview rendered offscreen (no display needed).")
+    p.add_argument("result", type=Path, help="result folder (from cvd process, or any folder in the result format)")
+    p.add_argument("--format", choices=["ply", "pcd", "xyz", "mesh"], default="ply",
+                   help="point-cloud file format, or mesh for TSDF fusion + marching cubes (default: ply)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output file (a folder with --per-frame); a mesh is .ply or .obj "
+                        "(default: RESULT/pointcloud.FORMAT, RESULT/mesh.ply or RESULT/pointclouds/)")
+    p.add_argument("--frames", type=_frame_range, default=(None, None), metavar="START:STOP",
+                   help="frame indices to use, Python-style and STOP excluded, e.g. 0:30 (default: all)")
+    p.add_argument("--per-frame", action="store_true", help="one point cloud per frame instead of one fused cloud")
+    p.add_argument("--voxel", type=float, default=None,
+                   help="point-cloud voxel size in the result's units (default: median depth / 256)")
+    p.add_argument("--max-depth", type=float, default=None,
+                   help="leave out depth beyond this, in the result's units (default: 95th percentile)")
+    p.add_argument("--stride", type=int, default=2, help="use every N-th pixel in x and y for point clouds (default: 2)")
+    p.add_argument("--no-outlier-removal", action="store_true", help="keep points that statistical outlier removal drops")
+    p.add_argument("--normals", action="store_true", help="estimate point normals, oriented towards the cameras")
+    p.add_argument("--tsdf-voxel", type=float, default=None, help="TSDF voxel size for meshes (default: median depth / 128)")
+    p.add_argument("--preview", type=Path, default=None, metavar="PNG",
+                   help="also render the cloud or mesh to this PNG (Open3D offscreen, CPU)")
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("presets", help="list the settings presets", description="List the presets in pipelines/ with one line each.")
+    p.set_defaults(func=_cmd_presets)
     return parser
 
 

@@ -12,8 +12,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import open3d as o3d
+import torch
 from tqdm import tqdm
 
+from .errors import CvdError
+from .geometry import transform_points, unproject
 from .result import Cameras, ResultFolder
 
 
@@ -54,32 +57,113 @@ def inverse_depth_range(depth: np.ndarray, percentiles: tuple[float, float]) -> 
     return float(lo), float(hi)
 
 
-def fuse_point_cloud(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, cfg: ExportConfig) -> o3d.geometry.PointCloud:
-    """World-frame coloured point cloud from (N, H, W) depth and (H, W, 3) uint8 frames."""
-    valid = depth[depth > 0]
-    cap = cfg.max_depth if cfg.max_depth is not None else float(np.percentile(valid, cfg.max_depth_percentile))
-    H, W = depth.shape[1:]
-    ys, xs = np.mgrid[0:H:cfg.point_stride, 0:W:cfg.point_stride]
-    pts, cols = [], []
-    for k in range(0, len(depth), cfg.frame_stride):
-        cam = cameras.frames[k]
-        d = depth[k][ys, xs]
-        ok = (d > 0) & (d <= cap)
-        K = cam.K
-        p = np.stack([(xs[ok] - K[0, 2]) / K[0, 0] * d[ok], (ys[ok] - K[1, 2]) / K[1, 1] * d[ok], d[ok]], -1)
-        world_from_cam = np.linalg.inv(cam.cam_from_world)
-        pts.append(p @ world_from_cam[:3, :3].T + world_from_cam[:3, 3])
-        cols.append(images[k][ys, xs][ok] / 255.0)
+def depth_cap(depth: np.ndarray, cfg: ExportConfig) -> float:
+    """The farthest depth kept in point clouds and meshes."""
+    return cfg.max_depth if cfg.max_depth is not None else float(np.percentile(depth[depth > 0], cfg.max_depth_percentile))
+
+
+def frame_points(depth: np.ndarray, image: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, cap: float,
+                 stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """World points (P, 3) and colours (P, 3) in [0, 1] of every ``stride``-th pixel of one (H, W) depth map
+    whose depth lies in (0, cap]."""
+    d = torch.from_numpy(np.ascontiguousarray(depth[::stride, ::stride], np.float32))[None]
+    S = np.diag([1.0 / stride, 1.0 / stride, 1.0])  # pixel (x, y) of the strided grid is (stride x, stride y)
+    cam_points = unproject(d, torch.from_numpy((S @ K).astype(np.float32))[None])
+    world = transform_points(torch.linalg.inv(torch.from_numpy(cam_from_world.astype(np.float32)))[None], cam_points)
+    ok = ((d > 0) & (d <= cap))[0].numpy()
+    return world[0].numpy()[ok].astype(np.float64), image[::stride, ::stride][ok] / 255.0
+
+
+def point_cloud(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, cfg: ExportConfig,
+                frames: range | None = None, normals: bool = False) -> o3d.geometry.PointCloud:
+    """Coloured world-frame point cloud fused over ``frames`` (every ``frame_stride``-th by default) of
+    (N, H, W) depth and (H, W, 3) uint8 frames: voxel down-sampling, then statistical outlier removal."""
+    cap = depth_cap(depth, cfg)
+    frames = frames if frames is not None else range(0, len(depth), cfg.frame_stride)
+    parts = [frame_points(depth[k], images[k], cameras.frames[k].K, cameras.frames[k].cam_from_world, cap,
+                          cfg.point_stride) for k in frames]
     cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(np.concatenate(pts).astype(np.float64))
-    cloud.colors = o3d.utility.Vector3dVector(np.concatenate(cols).astype(np.float64))
-    voxel = cfg.voxel_size if cfg.voxel_size is not None else float(np.median(valid)) / 256
+    cloud.points = o3d.utility.Vector3dVector(np.concatenate([p for p, _ in parts]))
+    cloud.colors = o3d.utility.Vector3dVector(np.concatenate([c for _, c in parts]))
+    if len(cloud.points) == 0:
+        return cloud
+    voxel = cfg.voxel_size if cfg.voxel_size is not None else float(np.median(depth[depth > 0])) / 256
     extent = float(np.max(cloud.get_max_bound() - cloud.get_min_bound()))
     voxel = max(voxel, extent / 2**20)  # Open3D refuses grids of more than ~2^21 cells a side
     cloud = cloud.voxel_down_sample(voxel)
     if cfg.outlier_neighbors > 0 and len(cloud.points) > cfg.outlier_neighbors:
         cloud, _ = cloud.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std)
+    if normals:
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8 * voxel, max_nn=30))
+        cloud.orient_normals_towards_camera_location(cameras.frames[frames[len(frames) // 2]].centre())
     return cloud
+
+
+def tsdf_mesh(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, cfg: ExportConfig,
+              frames: range | None = None, voxel: float | None = None) -> o3d.geometry.TriangleMesh:
+    """Triangle mesh by TSDF fusion of the depth maps and marching cubes, with vertex colours.
+
+    Open3D's sparse voxel-block grid; voxel: None = median depth / 128; truncation 4 voxels;
+    depth beyond the cap is ignored; a vertex needs weight from 3 frames (fewer if fewer are fused).
+    (Open3D 0.20's legacy ``ScalableTSDFVolume`` returned empty meshes here, even for a flat wall.)
+    """
+    cap = depth_cap(depth, cfg)
+    voxel = voxel or float(np.median(depth[depth > 0])) / 128
+    frames = frames if frames is not None else range(0, len(depth), cfg.frame_stride)
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3d.core.float32,) * 3, attr_channels=(1, 1, 3),
+        voxel_size=voxel, block_resolution=8, block_count=50_000)
+    for k in frames:
+        K = o3d.core.Tensor(cameras.frames[k].K.astype(np.float64))
+        pose = o3d.core.Tensor(cameras.frames[k].cam_from_world.astype(np.float64))
+        d = o3d.t.geometry.Image(np.ascontiguousarray(depth[k], np.float32))
+        colour = o3d.t.geometry.Image(np.ascontiguousarray(images[k], np.float32) / 255.0)
+        blocks = grid.compute_unique_block_coordinates(d, K, pose, 1.0, cap, 4.0)
+        grid.integrate(blocks, d, colour, K, K, pose, 1.0, cap, 4.0)
+    mesh = grid.extract_triangle_mesh(weight_threshold=float(min(3, len(frames)))).to_legacy()
+    mesh.compute_vertex_normals()
+    return mesh
+
+
+def write_geometry(path: Path, geometry) -> None:
+    """Write a point cloud (.ply, .pcd, .xyz) or mesh (.ply, .obj) atomically."""
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(geometry, o3d.geometry.TriangleMesh):
+        ok = o3d.io.write_triangle_mesh(str(tmp), geometry)
+    else:
+        ok = o3d.io.write_point_cloud(str(tmp), geometry)
+    if not ok:
+        tmp.unlink(missing_ok=True)
+        raise CvdError(f"Open3D could not write {path}", hint="check the folder is writable and the suffix is .ply, .pcd, .xyz or .obj")
+    if path.suffix == ".obj":  # Open3D names the material file after the temporary name
+        for side in tmp.parent.glob(f".{path.stem}.tmp.mtl"):
+            side.unlink()
+    tmp.replace(path)
+
+
+def render_preview(geometry, cameras: Cameras, median_depth: float, path: Path, size: tuple[int, int] = (960, 540)) -> None:
+    """A PNG of a point cloud or mesh from Open3D's offscreen renderer (CPU, no display): seen from
+    behind, above and to the right of the clip's middle camera, along its optical axis."""
+    import open3d.visualization.rendering as rendering
+
+    cam = cameras.frames[len(cameras.frames) // 2]
+    R = cam.cam_from_world[:3, :3]
+    centre = cam.centre()
+    forward, down, right = R.T @ np.array([0, 0, 1.0]), R.T @ np.array([0, 1.0, 0]), R.T @ np.array([1.0, 0, 0])
+    eye = centre - median_depth * (0.6 * forward + 0.3 * down - 0.5 * right)
+    renderer = rendering.OffscreenRenderer(*size)
+    material = rendering.MaterialRecord()
+    is_mesh = isinstance(geometry, o3d.geometry.TriangleMesh)
+    material.shader = "defaultLit" if is_mesh else "defaultUnlit"
+    material.point_size = 2.0
+    renderer.scene.set_background([1, 1, 1, 1])
+    renderer.scene.add_geometry("geometry", geometry, material)
+    fov = float(np.degrees(2 * np.arctan(cameras.height / (2 * cam.K[1, 1]))))
+    renderer.setup_camera(fov * 1.2, (centre + median_depth * forward).astype(np.float32), eye.astype(np.float32),
+                          (-down).astype(np.float32))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    o3d.io.write_image(str(path), renderer.render_to_image())
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
@@ -107,8 +191,68 @@ def run(result: ResultFolder, cameras: Cameras, images: list[np.ndarray], prior:
         cv2.imwrite(str(vis_dir / f"{cam.name}.png"), cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
         panels.append(np.concatenate([images[k], colorize(prior[k], lo, hi), vis], axis=1))
     write_video(result.root / "depth.mp4", panels, cfg.video_fps or fps)
-    cloud = fuse_point_cloud(final, images, cameras, cfg)
-    tmp = result.root / "pointcloud.tmp.ply"
-    o3d.io.write_point_cloud(str(tmp), cloud)
-    tmp.replace(result.root / "pointcloud.ply")
+    cloud = point_cloud(final, images, cameras, cfg)
+    write_geometry(result.root / "pointcloud.ply", cloud)
     return {"inverse_depth_range": [lo, hi], "points": len(cloud.points), "video_fps": cfg.video_fps or fps}
+
+
+GEOMETRY_FORMATS = ("ply", "pcd", "xyz", "mesh")
+
+
+@dataclass
+class GeometryExport:
+    """What ``cvd export`` writes: format ply | pcd | xyz (point clouds) or mesh (TSDF fusion, .ply or
+    .obj by ``out``'s suffix); frames: a Python-style [start, stop) range of frame indices;
+    per_frame: one cloud per frame instead of one fused cloud; tsdf_voxel: None = median depth / 128."""
+
+    format: str = "ply"
+    out: Path | None = None
+    frames: tuple[int | None, int | None] = (None, None)
+    per_frame: bool = False
+    normals: bool = False
+    tsdf_voxel: float | None = None
+    preview: Path | None = None
+
+
+def export_geometry(result_dir: Path, req: GeometryExport, cfg: ExportConfig) -> list[Path]:
+    """Point clouds or a mesh from a result folder's depth, frames and cameras; returns the written paths."""
+    if req.format not in GEOMETRY_FORMATS:
+        raise CvdError(f"unknown format {req.format!r}", hint=f"use one of {', '.join(GEOMETRY_FORMATS)}")
+    if req.per_frame and req.format == "mesh":
+        raise CvdError("--per-frame is for point clouds", hint="a mesh is always fused over the frames")
+    result = ResultFolder(result_dir).require()
+    cameras = result.read_cameras()
+    selected = range(len(cameras.frames))[slice(*req.frames)]
+    if len(selected) == 0:
+        raise CvdError(f"--frames selects none of the {len(cameras.frames)} frames", hint="use START:STOP, e.g. 0:30")
+    depth = np.stack([result.read_depth(f.name) for f in cameras.frames])
+    images = [result.read_frame(f.name) for f in cameras.frames]
+    if images[0].shape[:2] != depth.shape[1:]:
+        raise CvdError(f"frames are {images[0].shape[1]}x{images[0].shape[0]} but depth is "
+                       f"{depth.shape[2]}x{depth.shape[1]}", hint="the result folder is inconsistent; rerun cvd process")
+    written = []
+    if req.format == "mesh":
+        geometry = tsdf_mesh(depth, images, cameras, cfg, selected, req.tsdf_voxel)
+        path = req.out or result.root / "mesh.ply"
+        if path.suffix not in (".ply", ".obj"):
+            raise CvdError(f"a mesh is written as .ply or .obj, not {path.suffix or 'no suffix'}", hint="e.g. --out mesh.obj")
+        write_geometry(path, geometry)
+        written.append(path)
+    elif req.per_frame:
+        folder = req.out or result.root / "pointclouds"
+        for k in selected:
+            geometry = point_cloud(depth, images, cameras, cfg, range(k, k + 1), req.normals)
+            path = folder / f"{cameras.frames[k].name}.{req.format}"
+            write_geometry(path, geometry)
+            written.append(path)
+    else:
+        geometry = point_cloud(depth, images, cameras, cfg, selected, req.normals)
+        path = req.out or result.root / f"pointcloud.{req.format}"
+        if path.suffix != f".{req.format}":
+            raise CvdError(f"--out {path} does not end in .{req.format}", hint=f"name the file *.{req.format}")
+        write_geometry(path, geometry)
+        written.append(path)
+    if req.preview is not None:
+        render_preview(geometry, cameras, float(np.median(depth[depth > 0])), req.preview)
+        written.append(req.preview)
+    return written

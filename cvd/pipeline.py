@@ -7,6 +7,7 @@ plus top-level ``device`` and ``threads``.
 
 from __future__ import annotations
 
+import dataclasses
 import resource
 import shutil
 import sys
@@ -46,8 +47,41 @@ class ProcessConfig:
     threads: int = 0
 
 
+RUNTIME_FIELDS = ("device", "threads")  # where and how fast it runs, not what it computes
+
+
 def preset_names() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def preset_summaries() -> dict[str, str]:
+    """Each preset's name and the first line of its leading comment."""
+    out = {}
+    for name in preset_names():
+        first = (PRESET_DIR / f"{name}.toml").read_text().splitlines()[:1]
+        out[name] = first[0].lstrip("# ").strip() if first and first[0].startswith("#") else ""
+    return out
+
+
+def settings_hash(config: "ProcessConfig") -> str:
+    """Hash of everything that decides the result (the runtime fields are left out)."""
+    settings = asdict(config)
+    for name in RUNTIME_FIELDS:
+        settings.pop(name)
+    return fingerprint(settings)
+
+
+def parse_override(text: str) -> dict:
+    """``section.key=value`` (value in TOML syntax; bare words are strings) as a nested dict."""
+    name, sep, raw = text.partition("=")
+    parts = name.strip().split(".")
+    if not sep or not all(parts) or len(parts) > 2:
+        raise CvdError(f"--set {text!r} is not section.key=value", hint="e.g. --set finetune.epochs=5 or --set threads=2")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return {parts[0]: {parts[1]: value}} if len(parts) == 2 else {parts[0]: value}
 
 
 def _convert(value, annotation, where: str):
@@ -64,7 +98,7 @@ def _convert(value, annotation, where: str):
     if annotation is float and isinstance(value, int):
         return float(value)
     if annotation in (int, float, str, bool) and not isinstance(value, annotation):
-        raise CvdError(f"{where} must be {annotation.__name__}, got {value!r}", hint="fix the preset file")
+        raise CvdError(f"{where} must be {annotation.__name__}, got {value!r}", hint="fix the preset file or the --set value")
     return value
 
 
@@ -74,7 +108,11 @@ def apply_settings(config: ProcessConfig, settings: dict, source: str) -> Proces
     for name, value in settings.items():
         if name not in top:
             raise CvdError(f"{source}: unknown setting {name!r}", hint=f"known: {', '.join(top)}")
-        if isinstance(value, dict):
+        is_section = dataclasses.is_dataclass(top[name])
+        if is_section != isinstance(value, dict):
+            raise CvdError(f"{source}: {name!r} is " + (f"a section; set its keys as {name}.KEY" if is_section else "a single value"),
+                           hint=f"known in [{name}]: {', '.join(typing.get_type_hints(top[name]))}" if is_section else None)
+        if is_section:
             section = getattr(config, name)
             hints = typing.get_type_hints(type(section))
             for key, v in value.items():
@@ -148,7 +186,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
     fr, key = timed("frames", lambda: frames.run(input_path, work, config.frames, progress))
     summaries["frames"] = {"frames": len(fr.frames), "depth_size": fr.depth_size, "sfm_size": fr.sfm_size}
     if wanted("sfm"):
-        rec, key = timed("sfm", lambda: sfm.run(fr, work, config.sfm, key))
+        rec, key = timed("sfm", lambda: sfm.run(fr, work, config.sfm, key, config.threads))
         summaries["sfm"] = rec.summary
         _export_frames_and_cameras(rec, result)
     if wanted("pairs"):
@@ -172,7 +210,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
                                                                  tuned.depth, config.export, fps, progress))
     report = {
         "status": "complete" if last == STAGES[-1] else "partial", "stopped_after": stop_after,
-        "input": str(input_path), "config": asdict(config), "config_hash": fingerprint(config),
+        "input": str(input_path), "config": asdict(config), "config_hash": settings_hash(config),
         "stages": summaries, "seconds": times, "total_seconds": round(time.perf_counter() - t_start, 3),
         "peak_rss_mb": peak,
     }

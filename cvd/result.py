@@ -36,6 +36,11 @@ class FrameCamera:
     cam_from_world: np.ndarray
     registered: bool = True
 
+    def centre(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates."""
+        R, t = self.cam_from_world[:3, :3], self.cam_from_world[:3, 3]
+        return -R.T @ t
+
     def to_json(self) -> dict:
         return {
             "name": self.name,

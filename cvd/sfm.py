@@ -36,6 +36,9 @@ from .geometry import rescale_intrinsics
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
 
 MAPPERS = ("incremental", "global")
+# With known intrinsics the global mapper runs first: with the camera held fixed, pycolmap
+# 4.2.1's incremental mapper registered 4 of 60 frames of a rendered orbit clip (seed 502),
+# the global mapper all 60 (0.07 deg median rotation error).
 MATCHING = ("auto", "exhaustive", "sequential")
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 
@@ -56,7 +59,7 @@ class SfmConfig:
     real fox capture; max_interpolated_run:
     longest run of interior unregistered frames given interpolated poses."""
 
-    camera_model: str = "SIMPLE_RADIAL"
+    camera_model: str = "SIMPLE_PINHOLE"
     intrinsics: tuple[float, float, float, float] | None = None
     mapper: str = "incremental"
     matching: str = "auto"
@@ -69,7 +72,6 @@ class SfmConfig:
     min_registered: float = 0.5
     max_homography_inliers: float = 0.97
     max_interpolated_run: int = 5
-    threads: int = -1
 
 
 @dataclass
@@ -200,11 +202,11 @@ def fill_unregistered(poses: list[np.ndarray | None], max_run: int) -> tuple[lis
     return out, interpolated
 
 
-def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_intrinsics: bool) -> dict:
+def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_intrinsics: bool, threads: int) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = cfg.threads
+        opts.num_threads = threads
         # global bundle adjustment less often (every 25 % growth instead of 10 %) and with fewer
         # refinements; one model only (the largest is kept anyway)
         opts.ba_global_frames_ratio = opts.ba_global_points_ratio = 1.25
@@ -214,12 +216,19 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
             opts.ba_refine_focal_length = False
             opts.ba_refine_principal_point = False
             opts.ba_refine_extra_params = False
+            # image registration would otherwise refine the shared camera
+            opts.mapper.abs_pose_refine_focal_length = False
+            opts.mapper.abs_pose_refine_extra_params = False
         return pycolmap.incremental_mapping(db, images, out, opts)
     opts = pycolmap.GlobalPipelineOptions()
+    opts.num_threads = threads
+    if fixed_intrinsics:
+        opts.mapper.bundle_adjustment.refine_focal_length = False
+        opts.mapper.bundle_adjustment.refine_extra_params = False
     return pycolmap.global_mapping(db, images, out, opts)
 
 
-def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str, dict]:
+def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tuple[object, str, dict]:
     """Features, matching, parallax check and mapping; returns (model, mapper, diagnostics)."""
     db = root / "database.db"
     images = frames.root / "sfm"
@@ -236,12 +245,12 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str
         _write_masks(frames, Path(cfg.mask_dir), root / "masks")
         reader.mask_path = str(root / "masks")
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = cfg.threads
+    extraction.num_threads = threads
     extraction.sift.max_num_features = cfg.max_features
     pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = cfg.threads
+    matching.num_threads = threads
     if cfg.matching == "exhaustive" or (cfg.matching == "auto" and len(names) <= cfg.exhaustive_max_frames):
         pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
     else:
@@ -253,10 +262,11 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path) -> tuple[object, str
 
     tried = {}
     best, best_mapper = None, cfg.mapper
-    order = [cfg.mapper] + ([m for m in MAPPERS if m != cfg.mapper] if cfg.fallback_global else [])
+    first = "global" if fixed else cfg.mapper  # see the note at MAPPERS
+    order = [first] + ([m for m in MAPPERS if m != first] if cfg.fallback_global else [])
     for mapper in order:
         t0 = time.perf_counter()
-        recs = _map(cfg, mapper, db, images, root / f"sparse_{mapper}", fixed)
+        recs = _map(cfg, mapper, db, images, root / f"sparse_{mapper}", fixed, threads)
         rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
         n = rec.num_reg_images() if rec is not None else 0
         tried[mapper] = {"registered": n, "seconds": round(time.perf_counter() - t0, 1)}
@@ -305,8 +315,8 @@ def _fail(n_reg: int, n: int, root: Path) -> CvdError:
     )
 
 
-def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str) -> tuple[Reconstruction, str]:
-    """Run (or reuse) the SfM stage on the frames stage's output."""
+def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: int = 0) -> tuple[Reconstruction, str]:
+    """Run (or reuse) the SfM stage on the frames stage's output; threads: 0 = all cores."""
     _validate(cfg)
     stage = StageDir(work, "sfm")
     key = fingerprint("sfm", cfg, upstream_key)
@@ -314,7 +324,7 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str) -> tuple[
         return Reconstruction.load(stage.path), key
     root = stage.begin()
     logging.getLogger("pycolmap").setLevel(logging.WARNING)
-    rec, mapper, diagnostics = _run_colmap(frames, cfg, root)
+    rec, mapper, diagnostics = _run_colmap(frames, cfg, root, threads if threads > 0 else -1)
     n = len(frames.frames)
     n_reg = rec.num_reg_images() if rec is not None else 0
     if n_reg < max(2, cfg.min_registered * n):

@@ -12,7 +12,6 @@ import csv
 import fcntl
 import hashlib
 import io
-import json
 import os
 import re
 import subprocess

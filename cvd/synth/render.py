@@ -53,6 +53,11 @@ class Renderer:
             self._static = rc
         return rc
 
+    def distance_to_surface(self, points: np.ndarray, s: float = 0.0) -> np.ndarray:
+        """(P,) distance of (P, 3) world points to the scene's nearest surface at clip time ``s``."""
+        query = o3d.core.Tensor(np.asarray(points, np.float32))
+        return self._raycaster(s).compute_distance(query, nthreads=self.threads).numpy()
+
     def render(self, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int, s: float = 0.0) -> View:
         """Render at clip time ``s`` in [0, 1] (it only matters for moving objects)."""
         rays = camera_rays(K, cam_from_world, width, height)

@@ -1,0 +1,65 @@
+"""Presets in pipelines/, ``--set`` overrides, ``cvd presets`` and the settings hash."""
+
+import dataclasses
+import tomllib
+
+import pytest
+
+from cvd.cli import build_parser, main, process_config
+from cvd.errors import CvdError
+from cvd.pipeline import (PRESET_DIR, ProcessConfig, apply_settings, load_preset, parse_override, preset_names,
+                          preset_summaries, settings_hash)
+
+
+def test_every_preset_sets_only_known_keys_and_says_what_it_is():
+    assert set(preset_names()) == {"fast", "default", "quality", "paper"}
+    for name, line in preset_summaries().items():
+        assert len(line) > 20, name
+        settings = tomllib.loads((PRESET_DIR / f"{name}.toml").read_text())
+        config = load_preset(name)  # unknown keys or wrong types would raise
+        for section, values in settings.items():
+            if isinstance(values, dict):
+                for key, value in values.items():
+                    assert getattr(getattr(config, section), key) == value, f"{name}: {section}.{key}"
+    paper, default, fast = load_preset("paper"), load_preset("default"), load_preset("fast")
+    assert (paper.finetune.lr, paper.finetune.pairs_per_batch, paper.finetune.epochs) == (4e-4, 4, 20)
+    assert paper.finetune.warm_start_steps == 0 and paper.finetune.robust_px == 0
+    assert fast.finetune.epochs < default.finetune.epochs < load_preset("quality").finetune.epochs
+
+
+def test_set_overrides_parse_toml_values():
+    assert parse_override("finetune.epochs=5") == {"finetune": {"epochs": 5}}
+    assert parse_override("finetune.lr=3e-4") == {"finetune": {"lr": 3e-4}}
+    assert parse_override("sfm.camera_model=SIMPLE_RADIAL") == {"sfm": {"camera_model": "SIMPLE_RADIAL"}}
+    assert parse_override("flow.use_masks=false") == {"flow": {"use_masks": False}}
+    assert parse_override("threads=2") == {"threads": 2}
+    config = apply_settings(ProcessConfig(), parse_override("sfm.intrinsics=[500, 500, 320, 180]"), "--set")
+    assert config.sfm.intrinsics == (500, 500, 320, 180)
+    for bad, words in [("finetune.epochs", "section.key=value"), ("a.b.c=1", "section.key=value"),
+                       ("finetune.epoch=3", "unknown setting finetune.epoch"), ("finetune=3", "is a section"),
+                       ("threads.x=1", "a single value"), ("finetune.epochs=many", "must be int"),
+                       ("nothing=1", "unknown setting 'nothing'")]:
+        with pytest.raises(CvdError, match=words):
+            apply_settings(ProcessConfig(), parse_override(bad), "--set")
+
+
+def test_cli_options_win_over_set_which_wins_over_the_preset():
+    args = build_parser().parse_args(["process", "clip.mp4", "--out", "o", "--preset", "fast",
+                                      "--set", "finetune.epochs=7", "--set", "finetune.lr=2e-4", "--lr", "5e-5"])
+    config = process_config(args)
+    assert config.finetune.epochs == 7 and config.finetune.lr == 5e-5
+    assert config.finetune.warm_start_steps == load_preset("fast").finetune.warm_start_steps
+
+
+def test_settings_hash_ignores_where_it_runs():
+    base = load_preset("default")
+    runtime = dataclasses.replace(base, threads=1, device="cpu")
+    changed = apply_settings(load_preset("default"), {"finetune": {"epochs": 4}}, "test")
+    assert settings_hash(base) == settings_hash(runtime) != settings_hash(changed)
+
+
+def test_presets_command_lists_them(capsys):
+    assert main(["presets"]) == 0
+    out = capsys.readouterr().out
+    for name, line in preset_summaries().items():
+        assert f"{name}  " in out and line in out

@@ -251,6 +251,7 @@ def run_batch(in_dir: Path, out_dir: Path, cfg: BatchConfig, progress: bool = Tr
 
     if cfg.jobs < 1:
         raise CvdError("--jobs must be at least 1")
+    ray = _import_ray() if cfg.ray_address is not None else None
     config = load_preset(cfg.preset)  # checks the preset and the overrides before any clip runs
     for text in cfg.overrides:
         apply_settings(config, parse_override(text), f"--set {text}")
@@ -279,8 +280,8 @@ def run_batch(in_dir: Path, out_dir: Path, cfg: BatchConfig, progress: bool = Tr
         if progress:
             bar.write(line)
 
-    if cfg.ray_address is not None:
-        _run_with_ray(todo, out_dir, cfg, threads, config_hash, done)
+    if ray is not None:
+        _run_with_ray(ray, todo, out_dir, cfg, threads, config_hash, done)
     else:
         with ThreadPoolExecutor(max_workers=cfg.jobs) as pool:
             futures = {pool.submit(process_clip, c, out_dir, cfg, threads, config_hash): c for c in todo}
@@ -290,12 +291,16 @@ def run_batch(in_dir: Path, out_dir: Path, cfg: BatchConfig, progress: bool = Tr
     return write_summary(out_dir, clips, statuses, skipped_inputs)
 
 
-def _run_with_ray(todo: list[Clip], out_dir: Path, cfg: BatchConfig, threads: int, config_hash: str, done) -> None:
-    """One Ray task per clip, ``num_cpus=threads``; a local instance binds to 127.0.0.1 without a dashboard."""
+def _import_ray():
     try:
         import ray
     except ImportError:
-        raise CvdError("--ray needs Ray, which is not installed", hint="pip install 'cvd[ray]'")
+        raise CvdError("--ray needs Ray, which is not installed", hint="pip install 'cvd[ray]' (or pip install ray)")
+    return ray
+
+
+def _run_with_ray(ray, todo: list[Clip], out_dir: Path, cfg: BatchConfig, threads: int, config_hash: str, done) -> None:
+    """One Ray task per clip, ``num_cpus=threads``; a local instance binds to 127.0.0.1 without a dashboard."""
     local = cfg.ray_address in ("", "local")
     if local:
         ray.init(num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",

@@ -7,6 +7,7 @@ import pytest
 
 from cvd.batch import BatchConfig, find_clips, run_batch
 from cvd.cli import main
+from cvd.errors import CvdError
 from cvd.synth import SynthConfig, render_clip
 
 # small enough for CI: ~10 frames at 256x144, a short warm start and one epoch
@@ -77,7 +78,7 @@ def test_batch_records_failures_and_skips_done_clips(batch_input):
     assert {k: r["status"] for k, r in rows.items()} == {
         "day/clip0": "complete", "day/clip1": "complete", "broken.mp4": "failed", "short": "failed"}
     assert rows["broken.mp4"]["exit_code"] == 2 and "broken.mp4" in rows["broken.mp4"]["error"]
-    assert rows["short"]["exit_code"] == 2 and "frames" in rows["short"]["error"]
+    assert rows["short"]["exit_code"] == 2 and "usable frame" in rows["short"]["error"]
     for name in ("day/clip0", "day/clip1"):
         r = rows[name]
         assert r["frames"] == 10 and r["consistency_px_final"] < r["consistency_px_prior"]
@@ -98,7 +99,6 @@ def test_batch_records_failures_and_skips_done_clips(batch_input):
 
 
 def test_batch_with_ray_gives_the_same_summary(batch_input):
-    pytest.importorskip("ray")
     root, src = batch_input
     ray_summary = run_batch(src, root / "out_ray", BatchConfig(overrides=QUICK, ray_address="local", threads=1),
                             progress=False)
@@ -116,3 +116,14 @@ def test_batch_cli_errors(tmp_path, capsys):
     assert "no clips found" in capsys.readouterr().err
     assert main(["batch", str(tmp_path / "empty"), "--out", str(tmp_path / "o"), "--set", "finetune.nope=1"]) == 2
     assert "finetune.nope" in capsys.readouterr().err
+
+
+def test_ray_missing_is_a_clear_error(monkeypatch, tmp_path):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    src = tmp_path / "in"
+    _touch(src / "clip.mp4")
+    with pytest.raises(CvdError, match="--ray needs Ray") as err:
+        run_batch(src, tmp_path / "o", BatchConfig(overrides=QUICK, ray_address="local"), progress=False)
+    assert "pip install" in err.value.hint

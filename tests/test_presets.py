@@ -24,7 +24,7 @@ def test_every_preset_sets_only_known_keys_and_says_what_it_is():
     paper, default, fast = load_preset("paper"), load_preset("default"), load_preset("fast")
     assert (paper.finetune.lr, paper.finetune.pairs_per_batch, paper.finetune.epochs) == (4e-4, 4, 20)
     assert paper.finetune.warm_start_steps == 0 and paper.finetune.robust_px == 0
-    assert fast.finetune.epochs < default.finetune.epochs < load_preset("quality").finetune.epochs
+    assert fast.finetune.warm_start_steps < default.finetune.warm_start_steps < load_preset("quality").finetune.warm_start_steps
 
 
 def test_set_overrides_parse_toml_values():

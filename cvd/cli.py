@@ -196,6 +196,15 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    results = run_bench(args.suite, args.out, threads=args.threads, progress=not args.quiet)
+    print(f"cvd bench: {len(results['rows'])} rows in {results['seconds']:.0f} s; "
+          f"{args.out / 'results.md'}, results.json and plots in {args.out}")
+    return 0
+
+
 def _cmd_presets(args) -> int:
     from .pipeline import PRESET_DIR, preset_summaries
 
@@ -385,6 +394,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preview", type=Path, default=None, metavar="PNG",
                    help="also render the cloud or mesh to this PNG (Open3D offscreen, CPU)")
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("bench", help="accuracy, consistency, time and memory on rendered clips",
+                       description="Render the suite's clips (room, orbit, street, room with 2 moving objects, a "
+                                   "shaky clip with blur and noise; fixed seeds) and run the prior alone and the "
+                                   "default, fast and paper presets on each. Writes OUT/results.json, results.md "
+                                   "and plots; a rerun continues an interrupted benchmark.")
+    p.add_argument("--suite", choices=["quick", "full"], default="quick",
+                   help="quick: 16 frames at 320x180 (about 10 minutes on 2 cores); full: 60 frames at 640x360 "
+                        "(hours, mostly the paper preset) (default: quick)")
+    p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder (default: runs/bench)")
+    p.add_argument("--threads", type=int, default=0, help="threads per run, 0 = all cores (default: 0)")
+    p.add_argument("--quiet", action="store_true", help="no per-run lines")
+    p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("presets", help="list the settings presets", description="List the presets in pipelines/ with one line each.")
     p.set_defaults(func=_cmd_presets)

@@ -50,7 +50,8 @@ def median_scale(preds: list[np.ndarray], gts: list[np.ndarray]) -> float:
 
 
 def depth_metrics(preds: list[np.ndarray], gts: list[np.ndarray]) -> dict:
-    """Errors after one scale per sequence, plus AbsRel/delta1 after per-frame scales."""
+    """Errors after one scale per sequence, plus AbsRel/delta1 after per-frame scales and each
+    frame's AbsRel under the sequence scale (where flicker shows)."""
     scale = median_scale(preds, gts)
     p_all = np.concatenate([(p * scale)[_valid(p, g)] for p, g in zip(preds, gts)])
     g_all = np.concatenate([g[_valid(p, g)] for p, g in zip(preds, gts)])
@@ -63,8 +64,10 @@ def depth_metrics(preds: list[np.ndarray], gts: list[np.ndarray]) -> dict:
             pf_g.append(g[m])
     pf = depth_errors(np.concatenate(pf_p), np.concatenate(pf_g))
     coverage = float(np.mean(np.concatenate([_valid(p, g)[g > 0] for p, g in zip(preds, gts)])))
+    by_frame = [float(np.mean(np.abs(p[m] * scale - g[m]) / g[m])) if m.any() else float("nan")
+                for p, g in zip(preds, gts) for m in [_valid(p, g)]]
     return {"scale": scale, "sequence": seq, "per_frame": {k: pf[k] for k in ("abs_rel", "delta1")},
-            "coverage": coverage}
+            "coverage": coverage, "abs_rel_by_frame": by_frame}
 
 
 def consistency_error(

@@ -317,8 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("structure from motion")
     g.add_argument("--camera-model", default=None,
                    choices=["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
-                   help="COLMAP camera model of the one shared camera; SIMPLE_RADIAL or OPENCV for lenses with "
-                        "visible distortion (action cameras) (default: SIMPLE_PINHOLE)")
+                   help="COLMAP camera model of the one shared camera; SIMPLE_PINHOLE can pin the focal length "
+                        "better on undistorted clips that circle the scene, but drifted on a short low-parallax "
+                        "clip (docs/pipeline.md) (default: SIMPLE_RADIAL)")
     g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
                    help="known pinhole intrinsics in input-frame pixels; kept fixed (the global mapper then runs first)")
     g.add_argument("--mapper", choices=["incremental", "global"], default=None,

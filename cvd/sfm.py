@@ -59,7 +59,7 @@ class SfmConfig:
     real fox capture; max_interpolated_run:
     longest run of interior unregistered frames given interpolated poses."""
 
-    camera_model: str = "SIMPLE_PINHOLE"
+    camera_model: str = "SIMPLE_RADIAL"
     intrinsics: tuple[float, float, float, float] | None = None
     mapper: str = "incremental"
     matching: str = "auto"

@@ -84,7 +84,7 @@ def _render(clip: BenchClip, suite: BenchSuite, gt: Path) -> None:
         raise CvdError(f"rendering {clip.name} failed: {err.strip().splitlines()[-1:]}")
 
 
-def _prior_folder(run: Path, dst: Path) -> Path:
+def prior_folder(run: Path, dst: Path) -> Path:
     """The prior stage's depth (SfM units) of a run as a result folder."""
     if dst.exists():
         shutil.rmtree(dst)
@@ -96,7 +96,7 @@ def _prior_folder(run: Path, dst: Path) -> Path:
     return dst
 
 
-def _scores(pred: Path, gt: Path) -> dict:
+def scores(pred: Path, gt: Path) -> dict:
     m = evaluate(pred, gt)
     d, p = m["depth"], m["poses"]
     return {"abs_rel": d["sequence"]["abs_rel"], "delta1": d["sequence"]["delta1"],
@@ -136,7 +136,7 @@ def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None,
                 seconds[stage] = base["seconds"][stage]
                 peak = max(peak, base["peak_rss_mb"][stage])
     ft = report["stages"]["finetune"]
-    return {"method": preset, "exit": 0, **_scores(out, clip_dir / "gt"), "seconds": seconds,
+    return {"method": preset, "exit": 0, **scores(out, clip_dir / "gt"), "seconds": seconds,
             "end_to_end_s": round(sum(seconds.values()), 1), "peak_rss_mb": peak,
             "working_size": ft["working_size"], "pairs": ft["pairs"]}
 
@@ -165,7 +165,7 @@ def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = Tru
                 first = clip_dir / preset
                 prior = done.get((clip.name, "prior")) or {
                     "clip": clip.name, "method": "prior", "exit": 0,
-                    **_scores(_prior_folder(first, clip_dir / "prior"), clip_dir / "gt"),
+                    **scores(prior_folder(first, clip_dir / "prior"), clip_dir / "gt"),
                     "seconds": {"prior": row["seconds"]["prior"]}}
                 rows.append(prior)
             rows.append(row)

@@ -22,30 +22,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 
-from cvd.metrics import evaluate
+from cvd.bench import prior_folder, scores
 from cvd.result import ResultFolder
 
 PREPROCESSING = ("frames", "sfm", "pairs", "flow")
-
-
-def prior_folder(out: Path, dst: Path) -> Path:
-    """The prior stage's depth as a result folder (for the "prior" row)."""
-    if dst.exists():
-        shutil.rmtree(dst)
-    prior = ResultFolder(dst)
-    dst.mkdir(parents=True)
-    shutil.copy(out / "cameras.json", prior.cameras_path)
-    for f, d in zip(ResultFolder(out).read_cameras().frames, np.load(out / "work" / "prior" / "depth.npy")):
-        prior.write_depth(f.name, d)
-    return dst
-
-
-def scores(pred: Path, gt: Path) -> dict:
-    m = evaluate(pred, gt)
-    return {"abs_rel": m["depth"]["sequence"]["abs_rel"], "delta1": m["depth"]["sequence"]["delta1"],
-            "consistency": m["consistency"]["mean"]}
 
 
 def run_clip(scene: str, seed: int, args) -> list[dict]:

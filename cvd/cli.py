@@ -316,10 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--depth-long-side", type=int, default=None, help="long side of depth maps, a multiple of 64 (default: 384)")
     g = p.add_argument_group("structure from motion")
     g.add_argument("--camera-model", default=None,
-                   choices=["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
-                   help="COLMAP camera model of the one shared camera; SIMPLE_PINHOLE can pin the focal length "
-                        "better on undistorted clips that circle the scene, but drifted on a short low-parallax "
-                        "clip (docs/pipeline.md) (default: SIMPLE_RADIAL)")
+                   choices=["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
+                   help="COLMAP camera model of the one shared camera; auto maps with SIMPLE_RADIAL and "
+                        "SIMPLE_PINHOLE and keeps the lower reprojection error (docs/pipeline.md) (default: auto)")
     g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
                    help="known pinhole intrinsics in input-frame pixels; kept fixed (the global mapper then runs first)")
     g.add_argument("--mapper", choices=["incremental", "global"], default=None,

@@ -40,12 +40,19 @@ MAPPERS = ("incremental", "global")
 # 4.2.1's incremental mapper registered 4 of 60 frames of a rendered orbit clip (seed 502),
 # the global mapper all 60 (0.07 deg median rotation error).
 MATCHING = ("auto", "exhaustive", "sequential")
-CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+# "auto" maps with each of these and keeps the reconstruction with the lower reprojection error
+# (among those registering enough frames): on a rendered orbit clip SIMPLE_RADIAL traded focal
+# length for distortion (3 % low) where SIMPLE_PINHOLE was 0.4 % off, while on a short
+# low-parallax clip SIMPLE_PINHOLE drifted to 3.7x the focal length; in both the better model
+# had the lower reprojection error.
+AUTO_CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE")
 
 
 @dataclass
 class SfmConfig:
-    """camera_model: COLMAP model of the one shared camera; intrinsics: known
+    """camera_model: COLMAP model of the one shared camera, or "auto" (see
+    AUTO_CAMERA_MODELS); intrinsics: known
     ``fx, fy, cx, cy`` in input-frame pixels (then kept fixed); mapper:
     "incremental" or "global"; fallback_global: retry with the global mapper when
     fewer than ``fallback_below`` of the frames register; matching: "exhaustive"
@@ -57,9 +64,11 @@ class SfmConfig:
     at or above which the clip counts as rotation-only (exit code 3); measured
     0.99 for a pan from one spot, 0.91 for a 24-frame room clip, 0.59 for the
     real fox capture; max_interpolated_run:
-    longest run of interior unregistered frames given interpolated poses."""
+    longest run of interior unregistered frames given interpolated poses; max_pose_jump: a
+    frame whose camera centre is more than this many median steps off its neighbours' path is
+    treated as unregistered (0: off; see :func:`pose_outliers`)."""
 
-    camera_model: str = "SIMPLE_RADIAL"
+    camera_model: str = "auto"
     intrinsics: tuple[float, float, float, float] | None = None
     mapper: str = "incremental"
     matching: str = "auto"
@@ -72,6 +81,7 @@ class SfmConfig:
     min_registered: float = 0.5
     max_homography_inliers: float = 0.97
     max_interpolated_run: int = 5
+    max_pose_jump: float = 10.0
 
 
 @dataclass
@@ -187,6 +197,30 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, w: float) -> np.ndarray:
     return T
 
 
+def pose_outliers(poses: list[np.ndarray | None], factor: float, max_share: float = 0.1) -> list[int]:
+    """Frames registered far off the path: repeatedly, the frame whose camera centre lies farthest
+    from the line between its registered neighbours' centres, while that is more than ``factor``
+    median steps (a hand-held path is smooth at the frame rate; a frame the mapper put in the
+    wrong place is not). More than ``max_share`` of the frames off the path means the path is
+    irregular as a whole, not a few misplaced frames: then none is returned."""
+    known = [k for k, p in enumerate(poses) if p is not None]
+    if factor <= 0:
+        return []
+    n_registered = len(known)
+    centre = {k: -poses[k][:3, :3].T @ poses[k][:3, 3] for k in known}
+    out = []
+    while len(known) >= 5:
+        step = np.median([np.linalg.norm(centre[b] - centre[a]) / (b - a) for a, b in zip(known[:-1], known[1:])])
+        off = [np.linalg.norm(centre[k] - (centre[a] + (centre[b] - centre[a]) * (k - a) / (b - a))) / (b - a)
+               for a, k, b in zip(known[:-2], known[1:-1], known[2:])]
+        worst = int(np.argmax(off))
+        if off[worst] <= factor * step:
+            break
+        out.append(known[worst + 1])
+        known.pop(worst + 1)
+    return sorted(out) if len(out) <= max_share * n_registered else []
+
+
 def fill_unregistered(poses: list[np.ndarray | None], max_run: int) -> tuple[list[np.ndarray | None], list[bool]]:
     """Interpolate interior runs of missing poses no longer than ``max_run``.
 
@@ -207,6 +241,7 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = threads
+        opts.random_seed = 0  # the same clip gives the same poses (up to thread scheduling)
         # global bundle adjustment less often (every 25 % growth instead of 10 %) and with fewer
         # refinements; one model only (the largest is kept anyway)
         opts.ba_global_frames_ratio = opts.ba_global_points_ratio = 1.25
@@ -222,6 +257,7 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
         return pycolmap.incremental_mapping(db, images, out, opts)
     opts = pycolmap.GlobalPipelineOptions()
     opts.num_threads = threads
+    opts.random_seed = 0
     if fixed_intrinsics:
         opts.mapper.bundle_adjustment.refine_focal_length = False
         opts.mapper.bundle_adjustment.refine_extra_params = False
@@ -234,12 +270,15 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
     images = frames.root / "sfm"
     names = [f"{f.name}.jpg" for f in frames.frames]
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = cfg.camera_model
     fixed = cfg.intrinsics is not None
+    if fixed:
+        models = ("PINHOLE",)
+    else:
+        models = AUTO_CAMERA_MODELS if cfg.camera_model == "auto" else (cfg.camera_model,)
+    reader.camera_model = models[0]
     if fixed:
         K_in = np.array([[cfg.intrinsics[0], 0, cfg.intrinsics[2]], [0, cfg.intrinsics[1], cfg.intrinsics[3]], [0, 0, 1]])
         K_s = rescale_intrinsics(K_in, frames.input_size, frames.sfm_size)
-        reader.camera_model = "PINHOLE"
         reader.camera_params = ",".join(str(v) for v in (K_s[0, 0], K_s[1, 1], K_s[0, 2] + 0.5, K_s[1, 2] + 0.5))
     if cfg.mask_dir is not None:
         _write_masks(frames, Path(cfg.mask_dir), root / "masks")
@@ -261,20 +300,36 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
     homography_fraction = _check_parallax(db, cfg, root)
 
     tried = {}
-    best, best_mapper = None, cfg.mapper
+    best, best_mapper, best_score = None, cfg.mapper, None
+    enough = int(np.ceil(cfg.fallback_below * len(names)))
     first = "global" if fixed else cfg.mapper  # see the note at MAPPERS
     order = [first] + ([m for m in MAPPERS if m != first] if cfg.fallback_global else [])
-    for mapper in order:
-        t0 = time.perf_counter()
-        recs = _map(cfg, mapper, db, images, root / f"sparse_{mapper}", fixed, threads)
-        rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
-        n = rec.num_reg_images() if rec is not None else 0
-        tried[mapper] = {"registered": n, "seconds": round(time.perf_counter() - t0, 1)}
-        if rec is not None and (best is None or n > best.num_reg_images()):
-            best, best_mapper = rec, mapper
-        if n >= cfg.fallback_below * len(names):
-            break
+    for model in models:
+        if model != reader.camera_model:
+            _set_camera_model(db, model)
+        for mapper in order:
+            t0 = time.perf_counter()
+            recs = _map(cfg, mapper, db, images, root / f"sparse_{model}_{mapper}", fixed, threads)
+            rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
+            n = rec.num_reg_images() if rec is not None else 0
+            error = float(rec.compute_mean_reprojection_error()) if n else float("inf")
+            tried[f"{model}/{mapper}"] = {"registered": n, "reprojection_error_px": round(error, 4),
+                                          "seconds": round(time.perf_counter() - t0, 1)}
+            score = (min(n, enough), -error)  # enough frames first, then the lower reprojection error
+            if rec is not None and (best_score is None or score > best_score):
+                best, best_mapper, best_score = rec, mapper, score
+            if n >= enough:
+                break
     return best, best_mapper, {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
+
+
+def _set_camera_model(db: Path, model: str) -> None:
+    """Give the database's one camera another model, with the same initial focal length."""
+    with pycolmap.Database.open(db) as d:
+        cam = d.read_camera(1)
+        new = pycolmap.Camera.create_from_model_name(1, model, cam.mean_focal_length(), cam.width, cam.height)
+        new.has_prior_focal_length = cam.has_prior_focal_length
+        d.update_camera(new)
 
 
 def _check_parallax(db: Path, cfg: SfmConfig, root: Path) -> float:
@@ -338,6 +393,10 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
     for f in frames.frames:
         img = by_name.get(f"{f.name}.jpg")
         poses.append(None if img is None else np.vstack([img.cam_from_world().matrix(), [0, 0, 0, 1]]))
+    outliers = pose_outliers(poses, cfg.max_pose_jump)
+    for k in outliers:  # treated as unregistered: interpolated, and their observations left out
+        poses[k] = None
+        del by_name[f"{frames.frames[k].name}.jpg"]
     poses, interpolated = fill_unregistered(poses, cfg.max_interpolated_run)
 
     keep = [k for k, p in enumerate(poses) if p is not None]
@@ -380,7 +439,7 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
     (root / "database.db").unlink(missing_ok=True)
     summary = {
         "mapper": mapper, **diagnostics, "frames": n, "registered": n_reg,
-        "interpolated": int(sum(interpolated)), "dropped": n - len(keep), "points": int(len(xyz)),
+        "interpolated": int(sum(interpolated)), "pose_outliers": len(outliers), "dropped": n - len(keep), "points": int(len(xyz)),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "camera_model": cam.model.name, "camera_params": [float(v) for v in cam.params], "scale_to_unit_median_depth": scale,
     }

@@ -8,7 +8,7 @@ from cvd.errors import CvdError
 from cvd.metrics import flow_metrics, pose_metrics
 from cvd.pipeline import ProcessConfig, process
 from cvd.result import ResultFolder
-from cvd.sfm import fill_unregistered
+from cvd.sfm import fill_unregistered, pose_outliers
 from cvd.synth import SynthConfig, render_clip
 from cvd.synth.scenes import Scene, SceneObject, quad
 from cvd.synth.textures import make_texture, mip_pyramid
@@ -75,6 +75,19 @@ def test_interpolated_pose_of_an_unregistered_frame(room_clip):
     poses[0] = None  # not interior: stays missing
     filled, flags = fill_unregistered(poses, max_run=5)
     assert filled[0] is None and not flags[0]
+
+
+def test_a_frame_registered_off_the_path_is_an_outlier(room_clip, rng):
+    poses = [p.copy() for p in room_clip.read_cameras().poses()]
+    assert pose_outliers(poses, 10.0) == []
+    step = np.median([np.linalg.norm(poses[k + 1][:3, 3] - poses[k][:3, 3]) for k in range(len(poses) - 1)])
+    poses[9][:3, 3] += 40 * step * np.array([1.0, 0, 0])  # the mapper put frame 9 somewhere else
+    assert pose_outliers(poses, 10.0) == [9]
+    # a path that is erratic as a whole is left alone
+    wild = [p.copy() for p in poses]
+    for p in wild:
+        p[:3, 3] += rng.normal(0, 30 * step, 3)
+    assert pose_outliers(wild, 10.0) == []
 
 
 def test_rotation_only_clip_stops_with_exit_3(tmp_path):

@@ -322,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
                    help="known pinhole intrinsics in input-frame pixels; kept fixed (the global mapper then runs first)")
     g.add_argument("--mapper", choices=["incremental", "global"], default=None,
-                   help="COLMAP mapper; the other one is tried when too few frames register (default: incremental)")
+                   help="COLMAP mapper; the other one is tried when too few frames register (default: global)")
     g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default=None,
                    help="feature matching: all pairs, or a sliding window plus gaps 2^k; auto = exhaustive "
                         "up to 64 frames (default: auto)")

@@ -57,6 +57,7 @@ class FinetuneConfig:
     the paper); min_valid_fraction: pairs with less valid flow are dropped;
     warm_start_steps: steps fitting the triangulated depth before the epochs
     (0: start from the prior); warm_start_batch: frames per warm-start step;
+    warm_start_lr: Adam learning rate of the warm start (``lr`` is the epochs');
     min_parallax_deg / min_views / max_spread / triangulation_max_gap: which
     triangulated pixels are trusted (parallax per pair, estimates per pixel,
     spread of their depths around the median, largest pair gap used); prior_weight: warm-start weight of prior pixels;
@@ -77,6 +78,7 @@ class FinetuneConfig:
     min_valid_fraction: float = 0.1
     warm_start_steps: int = 300
     warm_start_batch: int = 4
+    warm_start_lr: float = 1e-4
     min_parallax_deg: float = 0.3
     triangulation_max_gap: int = 8
     min_views: int = 2
@@ -366,7 +368,12 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     if not history:
         history.append({"phase": "prior", "losses": initial})
 
+    def set_lr(value: float) -> None:
+        for group in opt.param_groups:
+            group["lr"] = value
+
     if phase == "warm_start" and cfg.warm_start_steps > 0:
+        set_lr(cfg.warm_start_lr)
         target, trusted = triangulated_targets(clip, cfg)
         weight = torch.where(trusted, 1.0, cfg.prior_weight)
         log_target = torch.log(target.clamp_min(1e-3))
@@ -386,6 +393,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         bar.close()
         history.append({"phase": "warm_start", "losses": _evaluate(model, clip, scale, cfg),
                         "triangulated_fraction": float(trusted.float().mean())})
+    set_lr(cfg.lr)
     if phase == "warm_start":
         phase, done = "epochs", 0
         _save_checkpoint(ckpt_path, key, model, opt, phase, done, history)

@@ -36,9 +36,11 @@ from .geometry import rescale_intrinsics
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
 
 MAPPERS = ("incremental", "global")
-# With known intrinsics the global mapper runs first: with the camera held fixed, pycolmap
-# 4.2.1's incremental mapper registered 4 of 60 frames of a rendered orbit clip (seed 502),
-# the global mapper all 60 (0.07 deg median rotation error).
+# The global mapper (GLOMAP) runs first by default: on a rendered orbit clip (seed 612) the
+# incremental mapper gave 4.6 deg median rotation error and a focal length 12.5 % low, the global
+# mapper 0.07 deg and 0.02 %. With known intrinsics it runs first even when "incremental" is
+# asked for: with the camera held fixed, pycolmap 4.2.1's incremental mapper registered 4 of the
+# 60 frames of orbit 502, the global mapper all 60 (0.04 deg).
 MATCHING = ("auto", "exhaustive", "sequential")
 CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 # "auto" maps with each of these and keeps the reconstruction with the lower reprojection error
@@ -54,7 +56,7 @@ class SfmConfig:
     """camera_model: COLMAP model of the one shared camera, or "auto" (see
     AUTO_CAMERA_MODELS); intrinsics: known
     ``fx, fy, cx, cy`` in input-frame pixels (then kept fixed); mapper:
-    "incremental" or "global"; fallback_global: retry with the global mapper when
+    "global" (GLOMAP) or "incremental"; fallback_global: retry with the other mapper when
     fewer than ``fallback_below`` of the frames register; matching: "exhaustive"
     (all pairs), "sequential" (window ``overlap`` plus pairs at gaps 2^k) or
     "auto" (exhaustive up to ``exhaustive_max_frames`` frames: on a rendered orbit
@@ -70,7 +72,7 @@ class SfmConfig:
 
     camera_model: str = "auto"
     intrinsics: tuple[float, float, float, float] | None = None
-    mapper: str = "incremental"
+    mapper: str = "global"
     matching: str = "auto"
     exhaustive_max_frames: int = 64
     fallback_global: bool = True
@@ -241,7 +243,6 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = threads
-        opts.random_seed = 0  # the same clip gives the same poses (up to thread scheduling)
         # global bundle adjustment less often (every 25 % growth instead of 10 %) and with fewer
         # refinements; one model only (the largest is kept anyway)
         opts.ba_global_frames_ratio = opts.ba_global_points_ratio = 1.25
@@ -257,7 +258,6 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
         return pycolmap.incremental_mapping(db, images, out, opts)
     opts = pycolmap.GlobalPipelineOptions()
     opts.num_threads = threads
-    opts.random_seed = 0
     if fixed_intrinsics:
         opts.mapper.bundle_adjustment.refine_focal_length = False
         opts.mapper.bundle_adjustment.refine_extra_params = False

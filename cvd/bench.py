@@ -64,8 +64,8 @@ class BenchSuite:
 
 
 SUITES = {
-    # 16 frames at 320x180: the paper preset's 20 epochs stay short
-    "quick": BenchSuite(16, (320, 180), _clips(900), settings=["frames.depth_long_side=320"]),
+    # 16 frames at 320x180, depth at 256x144: the paper preset's 20 epochs stay short
+    "quick": BenchSuite(16, (320, 180), _clips(900), settings=["frames.depth_long_side=256"]),
     "full": BenchSuite(60, (640, 360), _clips(600)),
 }
 

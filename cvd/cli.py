@@ -401,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "default, fast and paper presets on each. Writes OUT/results.json, results.md "
                                    "and plots; a rerun continues an interrupted benchmark.")
     p.add_argument("--suite", choices=["quick", "full"], default="quick",
-                   help="quick: 16 frames at 320x180 (about 10 minutes on 2 cores); full: 60 frames at 640x360 "
+                   help="quick: 16 frames at 320x180, depth at 256x144 (10-20 minutes on 2 cores); full: 60 frames at 640x360 "
                         "(hours, mostly the paper preset) (default: quick)")
     p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder (default: runs/bench)")
     p.add_argument("--threads", type=int, default=0, help="threads per run, 0 = all cores (default: 0)")

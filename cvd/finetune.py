@@ -78,7 +78,7 @@ class FinetuneConfig:
     min_valid_fraction: float = 0.1
     warm_start_steps: int = 300
     warm_start_batch: int = 4
-    warm_start_lr: float = 1e-3
+    warm_start_lr: float = 1e-4
     min_parallax_deg: float = 0.3
     triangulation_max_gap: int = 8
     min_views: int = 2

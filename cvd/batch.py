@@ -171,10 +171,11 @@ def process_clip(clip: Clip, out_dir: Path, cfg: BatchConfig, threads: int, conf
             return {"clip": clip.name, "output": clip.output, "status": "busy",
                     "error": "another cvd batch is processing this clip", "exit_code": None}
         t0 = time.perf_counter()
+        cmd = clip_command(clip, out_dir, cfg, threads)
         with open(log, "w") as fh:
-            fh.write("$ " + " ".join(clip_command(clip, out_dir, cfg, threads)) + "\n")
+            fh.write("$ " + " ".join(cmd) + "\n")
             fh.flush()
-            rc = subprocess.call(clip_command(clip, out_dir, cfg, threads), stdout=fh, stderr=subprocess.STDOUT,
+            rc = subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL)
         status = {"clip": clip.name, "output": clip.output, "config_hash": config_hash, "exit_code": rc,
                   "seconds": round(time.perf_counter() - t0, 1), "log": log.relative_to(out_dir).as_posix()}

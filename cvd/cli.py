@@ -9,6 +9,7 @@ from pathlib import Path
 from . import __version__
 from .cache import STAGES
 from .errors import EXIT_USAGE, CvdError
+from .models import PRIORS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -54,9 +55,9 @@ def _cmd_train_prior(args) -> int:
     from .train_prior import TrainPriorConfig, train_prior
 
     w, h = args.size
-    cfg = TrainPriorConfig(data=args.data, data_dir=args.data_dir, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+    cfg = TrainPriorConfig(prior=args.prior, data=args.data, data_dir=args.data_dir, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                            width=w, height=h, val_every=args.val_every, seed=args.seed, threads=args.threads,
-                           device=args.device, init=args.weights, command="cvd " + " ".join(sys.argv[1:]))
+                           data_workers=args.data_workers, device=args.device, init=args.weights, command="cvd " + " ".join(sys.argv[1:]))
     final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
     print(f"weights: {cfg.out / 'weights.safetensors'}  validation abs_rel {final['abs_rel']:.4f} "
           f"delta1 {final['delta1']:.3f} (constant depth {final['constant_abs_rel']:.4f})")
@@ -77,7 +78,7 @@ def _cmd_predict(args) -> int:
     from .frames import FramesConfig
     from .prior import PriorConfig, run_predict
 
-    cfg = PriorConfig(weights=args.weights, batch_size=args.batch_size)
+    cfg = PriorConfig(name=args.prior, weights=args.weights, batch_size=args.batch_size)
     frames_cfg = FramesConfig(fps=args.fps, max_frames=args.max_frames, depth_long_side=args.depth_long_side,
                               min_frames=1)
     result = run_predict(args.input, args.out, cfg, frames_cfg, intrinsics=args.intrinsics, hfov=args.hfov,
@@ -94,7 +95,7 @@ PROCESS_OPTIONS = {
     "camera_model": ("sfm", "camera_model"), "intrinsics": ("sfm", "intrinsics"), "mapper": ("sfm", "mapper"),
     "matching": ("sfm", "matching"), "mask_dir": ("sfm", "mask_dir"),
     "max_gap": ("pairs", "max_gap"), "flow_method": ("flow", "method"), "dis_preset": ("flow", "dis_preset"),
-    "weights": ("prior", "weights"),
+    "prior": ("prior", "name"), "weights": ("prior", "weights"),
     "epochs": ("finetune", "epochs"), "lr": ("finetune", "lr"), "resolution": ("finetune", "resolution"),
     "warm_start_steps": ("finetune", "warm_start_steps"),
     "max_depth": ("export", "max_depth"), "voxel_size": ("export", "voxel_size"),
@@ -196,6 +197,23 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _cmd_export_model(args) -> int:
+    from .models.onnx_export import export_onnx, onnx_max_difference
+    from .prior import load_prior
+
+    w, h = args.size
+    model, _ = load_prior(args.weights, "cpu", args.prior)
+    export_onnx(model, args.onnx, w, h)
+    print(f"wrote {args.onnx} ({args.prior}, input 1x3x{h}x{w}, dynamic batch)")
+    if not args.no_check:
+        diff = onnx_max_difference(args.onnx, model, w, h)
+        print(f"onnxruntime vs PyTorch: largest depth difference {diff:.2e}")
+        if diff > 1e-4:
+            raise CvdError(f"the exported graph differs from PyTorch by {diff:.2e} (more than 1e-4)",
+                           hint="report this with the prior and the torch / onnxruntime versions")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from .bench import run_bench
 
@@ -249,8 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics as JSON")
     p.set_defaults(func=_cmd_eval)
 
-    p = sub.add_parser("train-prior", help="train the PyD-Net depth prior",
-                       description="Train PyD-Net; checkpoints every 50 steps into --out, --resume continues.")
+    p = sub.add_parser("train-prior", help="train a depth prior (PyD-Net by default)",
+                       description="Train a depth prior; checkpoints every 50 steps into --out, --resume continues.")
+    p.add_argument("--prior", default="pydnet", choices=list(PRIORS),
+                   help="architecture: pydnet (2.0 M parameters), fastmde (4.2 M), lapdepth-lite (3.3 M) (default: pydnet)")
     p.add_argument("--data", default="synthetic", choices=["synthetic", "rgbd", "stereo"],
                    help="training data: 'synthetic' streams random rendered scenes (default); 'rgbd' reads "
                         "DATA_DIR/frames (or rgb) + DATA_DIR/depth (.npy, or 16-bit png in mm); 'stereo' reads "
@@ -269,16 +289,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="torch device (default: auto)")
     p.add_argument("--threads", type=int, default=0, help="CPU threads for torch, 0 = all (default: 0)")
+    p.add_argument("--data-workers", type=int, default=1, choices=[0, 1],
+                   help="1: render or read the next batches in a child process while the network trains "
+                        "(default); 0: in this process")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train_prior)
 
     p = sub.add_parser("predict", help="the depth prior alone, frame by frame (the flickering baseline)",
-                       description="Run the PyD-Net prior on every frame of a video, an image folder or a single "
+                       description="Run the depth prior on every frame of a video, an image folder or a single "
                                    "image; writes frames/, depth/ (network units) and cameras.json.")
     p.add_argument("input", type=Path, help="video file, jpg/png image, or folder of images")
     p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--prior", default="pydnet", choices=list(PRIORS), help="prior architecture (default: pydnet)")
     p.add_argument("--weights", type=Path, default=None, metavar="PATH",
-                   help="PyD-Net checkpoint (default: the weights shipped with cvd)")
+                   help="checkpoint of that prior (default: the weights shipped with cvd, pydnet only)")
     p.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
                    help="pinhole intrinsics in input pixels for cameras.json (default: from --hfov)")
     p.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view when --intrinsics is not given (default: 60)")
@@ -335,7 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--dis-preset", choices=["ultrafast", "fast", "medium"], default=None,
                    help="DIS preset (default: medium)")
     g = p.add_argument_group("prior and fine-tuning")
-    g.add_argument("--weights", type=Path, default=None, help="PyD-Net weights (default: the ones shipped with cvd)")
+    g.add_argument("--prior", default=None, choices=list(PRIORS), help="prior architecture (default: preset, pydnet)")
+    g.add_argument("--weights", type=Path, default=None,
+                   help="checkpoint of that prior (default: the weights shipped with cvd, pydnet only)")
     g.add_argument("--epochs", type=int, default=None, help="geometric fine-tuning epochs over all pairs (default: preset)")
     g.add_argument("--lr", type=float, default=None, help="fine-tuning learning rate (default: preset)")
     g.add_argument("--resolution", type=float, default=None,
@@ -394,6 +420,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preview", type=Path, default=None, metavar="PNG",
                    help="also render the cloud or mesh to this PNG (Open3D offscreen, CPU)")
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("export-model", help="export a depth prior as ONNX",
+                       description="Write a prior as an ONNX graph: input 'image' (B, 3, H, W) float32 RGB in [0, 1], "
+                                   "output 'depth' (B, 1, H, W) in network units; the batch is dynamic, the size fixed. "
+                                   "Then runs it with onnxruntime and compares with PyTorch (must agree within 1e-4).")
+    p.add_argument("--prior", default="pydnet", choices=list(PRIORS), help="architecture (default: pydnet)")
+    p.add_argument("--weights", type=Path, default=None, metavar="PATH",
+                   help="checkpoint of that prior (default: the weights shipped with cvd, pydnet only)")
+    p.add_argument("--onnx", type=Path, required=True, metavar="FILE", help="ONNX file to write")
+    p.add_argument("--size", type=_size, default=(384, 224), metavar="WxH", help="input size (default: 384x224)")
+    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison")
+    p.set_defaults(func=_cmd_export_model)
 
     p = sub.add_parser("bench", help="accuracy, consistency, time and memory on rendered clips",
                        description="Render the suite's clips (room, orbit, street, room with 2 moving objects, a "

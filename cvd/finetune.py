@@ -38,7 +38,7 @@ from .flow import FlowStore
 from .geometry import (pixel_grid, relative_pose, rescale_intrinsics, sample, transform_points, triangulate_flow,
                        unproject_pixels)
 from .losses import edge_aware_smoothness, geometric_pair_losses
-from .models.pydnet import MAX_DISP, MIN_DISP, disparity_to_depth
+from .models.base import MAX_DISP, MIN_DISP, disparity_to_depth, freeze_batch_norm
 from .models.weights import save_weights
 from .prior import PriorConfig, PriorDepth, load_prior, sparse_depth_samples
 from .result import read_image, read_json
@@ -348,8 +348,9 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
-    model, _ = load_prior(prior_cfg.weights, device)
+    model, _ = load_prior(prior_cfg.weights, device, prior_cfg.name)
     model.train()
+    freeze_batch_norm(model)  # PyD-Net has none; the MobileNet priors keep their training statistics
     if cfg.train == "decoders":
         for p in model.encoder.parameters():
             p.requires_grad_(False)
@@ -447,7 +448,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
     depth = depth[:, 0].cpu().numpy().astype(np.float32)
     np.save(stage.path / "depth.npy", depth)
-    save_weights(model, stage.path / "weights.safetensors", {"architecture": "PyDNet", "finetuned_on": str(rec.root)})
+    save_weights(model, stage.path / "weights.safetensors", {"architecture": type(model).__name__, "finetuned_on": str(rec.root)})
     ckpt_path.unlink(missing_ok=True)
     summary = {"pairs": P, "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),
                "initial": initial, "final": final, "history": history, "seconds": round(time.perf_counter() - t0, 2),

@@ -20,7 +20,8 @@ from .device import select_device
 from .cache import StageDir, fingerprint
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .geometry import rescale_intrinsics
-from .models.pydnet import PyDNet
+from .models import build_prior
+from .models.base import DepthNet
 from .models.weights import DEFAULT_WEIGHTS, load_into, state_checksum
 from .result import Cameras, FrameCamera, ResultFolder, read_image, read_json
 from .sfm import Reconstruction
@@ -29,28 +30,32 @@ from .synth.camera import intrinsics_from_fov
 
 @dataclass
 class PriorConfig:
-    """weights: a PyD-Net checkpoint (None: the weights shipped with cvd);
-    batch_size: frames per forward pass (2 keeps inference under ~100 MB at
+    """name: the architecture (``pydnet``, ``fastmde``, ``lapdepth-lite``; see
+    :mod:`cvd.models`); weights: a checkpoint of it (None: the weights shipped
+    with cvd, which exist for ``pydnet``); batch_size: frames per forward pass (2 keeps inference under ~100 MB at
     384x224 and is as fast per frame as 8 on a CPU); min_points: sparse points a
     frame needs for its own scale estimate."""
 
+    name: str = "pydnet"
     weights: Path | None = None
     batch_size: int = 2
     min_points: int = 10
 
 
-def load_prior(weights: Path | None = None, device: torch.device | str = "cpu") -> tuple[PyDNet, dict]:
-    """PyD-Net in eval mode with the given (or default) weights, and their metadata."""
+def load_prior(weights: Path | None = None, device: torch.device | str = "cpu",
+               name: str = "pydnet") -> tuple[DepthNet, dict]:
+    """The prior ``name`` in eval mode with the given (or default) weights, and their metadata."""
+    model = build_prior(name)
+    if weights is None and (name != "pydnet" or not DEFAULT_WEIGHTS.is_file()):
+        raise CvdError(f"this installation has no default weights for the {name} prior",
+                       hint=f"train them with cvd train-prior --prior {name} and pass --weights PATH")
     path = Path(weights) if weights else DEFAULT_WEIGHTS
-    if weights is None and not path.is_file():
-        raise CvdError("this installation has no default prior weights", hint="pass --weights PATH (made by cvd train-prior)")
-    model = PyDNet()
     meta = load_into(model, path)
     return model.to(device, memory_format=torch.channels_last).eval(), meta
 
 
 @torch.inference_mode()
-def predict_depth(model: PyDNet, images: list[np.ndarray], batch_size: int = 8) -> list[np.ndarray]:
+def predict_depth(model: DepthNet, images: list[np.ndarray], batch_size: int = 8) -> list[np.ndarray]:
     """(H, W) float32 depth in network units for each (H, W, 3) uint8 RGB image (all the same size)."""
     device = next(model.parameters()).device
     out = []
@@ -72,7 +77,7 @@ def run_predict(input_path: Path, out: Path, cfg: PriorConfig, frames_cfg: frame
     result = ResultFolder(out)
     if result.is_complete() and not overwrite:
         raise CvdError(f"{out} already holds a complete result", hint="pass --overwrite to replace it")
-    model, meta = load_prior(cfg.weights, select_device(device, threads))
+    model, meta = load_prior(cfg.weights, select_device(device, threads), cfg.name)
     t0 = time.perf_counter()
     fr, _ = frames_stage.run(input_path, out / "work", frames_cfg, progress)
     result.report_path.unlink(missing_ok=True)
@@ -149,10 +154,10 @@ def run(rec: Reconstruction, work: Path, cfg: PriorConfig, upstream_key: str, de
     The reconstruction keeps its units (median sparse-point depth 1); the
     network's output is multiplied by one clip-wide scale (see :func:`sfm_scale`).
     """
-    model, meta = load_prior(cfg.weights, device)
+    model, meta = load_prior(cfg.weights, device, cfg.name)
     stage = StageDir(work, "prior")
     weights_sha = state_checksum(model.state_dict())
-    key = fingerprint("prior", cfg.batch_size, cfg.min_points, weights_sha, upstream_key)
+    key = fingerprint("prior", cfg.name, cfg.batch_size, cfg.min_points, weights_sha, upstream_key)
     if stage.is_done(key):
         return PriorDepth.load(stage.path), key
     root = stage.begin()

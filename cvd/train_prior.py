@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
+import queue
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -27,7 +29,8 @@ from .errors import CvdError
 from .frames import natural_key
 from .losses import (STEREO_MAX_DISPARITY, downsample_depth, gradient_matching_loss, scale_invariant_log_loss,
                      stereo_losses)
-from .models.pydnet import PyDNet, disparity_to_depth
+from .models import build_prior
+from .models.base import DepthNet, disparity_to_depth
 from .models.weights import load_into, save_weights
 from .result import read_image
 from .synth.camera import intrinsics_from_fov, rotation
@@ -48,6 +51,7 @@ GRADIENT_WEIGHT = 0.5
 
 @dataclass
 class TrainPriorConfig:
+    prior: str = "pydnet"
     data: str = "synthetic"
     data_dir: Path | None = None
     out: Path = Path("runs/prior")
@@ -62,6 +66,7 @@ class TrainPriorConfig:
     checkpoint_every: int = 50
     seed: int = 0
     threads: int = 0
+    data_workers: int = 1
     device: str = "auto"
     init: Path | None = None
     command: str = field(default="", repr=False)
@@ -261,6 +266,59 @@ class SyntheticViews:
         return x.contiguous(), d.contiguous()
 
 
+def _produce(stream, n: int, out: "multiprocessing.Queue") -> None:
+    """Child process of :class:`Prefetch`: batches as numpy arrays, each with the stream state after it."""
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    while True:
+        a, b = stream.batch(n)
+        out.put(((a.numpy(), b.numpy()), stream.state()))
+
+
+class Prefetch:
+    """Draws a stream's batches in a child process while the network trains, so that rendering
+    or decoding overlaps the optimiser step. ``state`` is the stream's state after the last batch
+    handed out, which is what a checkpoint must store to resume from there."""
+
+    def __init__(self, stream, n: int, ahead: int = 3):
+        self.state = stream.state()
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process holding torch's thread pool
+        self._queue = ctx.Queue(ahead)
+        self._proc = ctx.Process(target=_produce, args=(stream, n, self._queue), daemon=True)
+        self._proc.start()
+
+    def batch(self) -> tuple[torch.Tensor, torch.Tensor]:
+        while True:
+            try:
+                (a, b), self.state = self._queue.get(timeout=5)
+                return torch.from_numpy(a), torch.from_numpy(b)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    raise CvdError(f"the data worker stopped (exit code {self._proc.exitcode})",
+                                   hint="rerun with --data-workers 0 to see the error in this process")
+
+    def close(self) -> None:
+        self._proc.terminate()
+        self._proc.join()
+
+
+class InProcess:
+    """The same interface as :class:`Prefetch`, drawing batches in this process."""
+
+    def __init__(self, stream, n: int):
+        self.stream, self.n = stream, n
+
+    @property
+    def state(self) -> dict:
+        return self.stream.state()
+
+    def batch(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.stream.batch(self.n)
+
+    def close(self) -> None:
+        pass
+
+
 def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor) -> torch.Tensor:
     """Scale-invariant log loss + gradient matching at every output scale.
 
@@ -280,7 +338,7 @@ def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor) -> torch.T
     return total
 
 
-def stereo_loss(model: PyDNet, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+def stereo_loss(model: DepthNet, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
     """Monodepth self-supervision summed over the output scales. The right view's disparity is
     the network's output on the mirrored right image, mirrored back (one network, one forward pass)."""
     outputs = model(torch.cat([left, right.flip(-1)]).contiguous(memory_format=torch.channels_last))
@@ -292,7 +350,7 @@ def stereo_loss(model: PyDNet, left: torch.Tensor, right: torch.Tensor) -> torch
     return total
 
 
-def batch_loss(data: str, model: PyDNet, batch: tuple[torch.Tensor, torch.Tensor], device) -> torch.Tensor:
+def batch_loss(data: str, model: DepthNet, batch: tuple[torch.Tensor, torch.Tensor], device) -> torch.Tensor:
     """The training loss of one batch for a data mode."""
     a, b = (t.to(device) for t in batch)
     if data == "stereo":
@@ -301,7 +359,7 @@ def batch_loss(data: str, model: PyDNet, batch: tuple[torch.Tensor, torch.Tensor
 
 
 @torch.no_grad()
-def validate_stereo(model: PyDNet, left: torch.Tensor, right: torch.Tensor, device) -> dict:
+def validate_stereo(model: DepthNet, left: torch.Tensor, right: torch.Tensor, device) -> dict:
     """Mean stereo loss on held-out pairs."""
     model.eval()
     losses = [stereo_loss(model, left[k:k + 8].to(device), right[k:k + 8].to(device)).item()
@@ -311,7 +369,7 @@ def validate_stereo(model: PyDNet, left: torch.Tensor, right: torch.Tensor, devi
 
 
 @torch.no_grad()
-def validate(model: PyDNet, images: torch.Tensor, depths: torch.Tensor, device) -> dict:
+def validate(model: DepthNet, images: torch.Tensor, depths: torch.Tensor, device) -> dict:
     """AbsRel and delta1 on held-out views, each image aligned by its median ratio,
     plus the constant-depth baseline under the same alignment."""
     model.eval()
@@ -366,11 +424,39 @@ def _lr_factor(step: int, total: int) -> float:
     return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(step / total, 1.0)))
 
 
-def _save_checkpoint(path: Path, model, opt, step: int, stream: SyntheticViews, history: list) -> None:
+def _save_checkpoint(path: Path, model, opt, step: int, data_state: dict, history: list) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                "data": json.dumps(stream.state()), "history": json.dumps(history)}, tmp)
+                "data": json.dumps(data_state), "history": json.dumps(history)}, tmp)
     os.replace(tmp, path)
+
+
+def _train_steps(cfg: TrainPriorConfig, model, opt, source, start: int, history: list, val: tuple, check,
+                 log, bar, ckpt_path: Path, device) -> None:
+    """Optimiser steps ``start .. cfg.steps``: validate every ``val_every``, checkpoint every ``checkpoint_every``."""
+    t0 = time.time()
+    running = None
+    for step in range(start, cfg.steps):
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
+        loss = batch_loss(cfg.data, model, source.batch(), device)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        running = loss.item() if running is None else 0.95 * running + 0.05 * loss.item()
+        bar.set_postfix(loss=f"{running:.4f}")
+        bar.update(1)
+        done = step + 1
+        if done % cfg.val_every == 0 or done == cfg.steps:
+            numbers = check(model, *val, device)
+            entry = {"step": done, "loss": running, "seconds": round(time.time() - t0, 1), **numbers}
+            history.append(entry)
+            log.write(json.dumps(entry) + "\n")
+            log.flush()
+            bar.write(f"step {done}: loss {running:.4f} {_format_validation(numbers)}")
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            _save_checkpoint(ckpt_path, model, opt, done, source.state, history)
 
 
 def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = True) -> dict:
@@ -381,7 +467,7 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     stream = _training_stream(cfg)  # bad data folders fail here, before OUT is created
     cfg.out.mkdir(parents=True, exist_ok=True)
     ckpt_path = cfg.out / "checkpoint.pt"
-    model = PyDNet().to(device, memory_format=torch.channels_last)  # 1.8x faster on CPU than NCHW
+    model = build_prior(cfg.prior).to(device, memory_format=torch.channels_last)  # 1.8x faster on CPU than NCHW
     if cfg.init:
         load_into(model, cfg.init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -399,35 +485,17 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     val_a, val_b = _validation_set(cfg)
     check = validate_stereo if cfg.data == "stereo" else validate
     log = open(cfg.out / "log.jsonl", "a")
-    t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=start, desc="train-prior", unit="step", disable=not progress)
     model.train()
-    running = None
-    for step in range(start, cfg.steps):
-        for g in opt.param_groups:
-            g["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
-        loss = batch_loss(cfg.data, model, stream.batch(cfg.batch_size), device)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        running = loss.item() if running is None else 0.95 * running + 0.05 * loss.item()
-        bar.set_postfix(loss=f"{running:.4f}")
-        bar.update(1)
-        done = step + 1
-        if done % cfg.val_every == 0 or done == cfg.steps:
-            val = check(model, val_a, val_b, device)
-            entry = {"step": done, "loss": running, "seconds": round(time.time() - t0, 1), **val}
-            history.append(entry)
-            log.write(json.dumps(entry) + "\n")
-            log.flush()
-            bar.write(f"step {done}: loss {running:.4f} {_format_validation(val)}")
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            _save_checkpoint(ckpt_path, model, opt, done, stream, history)
+    source = Prefetch(stream, cfg.batch_size) if cfg.data_workers > 0 else InProcess(stream, cfg.batch_size)
+    try:
+        _train_steps(cfg, model, opt, source, start, history, (val_a, val_b), check, log, bar, ckpt_path, device)
+    finally:
+        source.close()
     bar.close()
     final = history[-1] if history else check(model, val_a, val_b, device)
     save_weights(model, cfg.out / "weights.safetensors", {
-        "architecture": "PyDNet", "parameters": sum(p.numel() for p in model.parameters()),
+        "architecture": type(model).__name__, "prior": cfg.prior, "parameters": sum(p.numel() for p in model.parameters()),
         "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""), "steps": cfg.steps,
         "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
         "validation": final, "history": history, "date": time.strftime("%Y-%m-%d"),

@@ -17,7 +17,7 @@ import resource
 import torch
 
 from cvd.losses import geometric_pair_losses
-from cvd.models.pydnet import disparity_to_depth
+from cvd.models.base import disparity_to_depth
 from cvd.prior import load_prior
 
 

@@ -7,7 +7,8 @@ import torch
 
 from cvd.geometry import relative_pose, rigid_flow, triangulate_flow
 from cvd.losses import geometric_pair_losses, robust
-from cvd.models.pydnet import PyDNet, disparity_to_depth
+from cvd.models.base import disparity_to_depth
+from cvd.models.pydnet import PyDNet
 
 
 def _tiny_pair(flow_x: float):

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from cvd.errors import CvdError
-from cvd.models.pydnet import PyDNet, depth_to_disparity, disparity_to_depth
+from cvd.models.base import depth_to_disparity, disparity_to_depth
+from cvd.models.pydnet import PyDNet
 from cvd.models.weights import load_into, read_weights, save_weights
 from cvd.train_prior import SyntheticViews, supervised_loss
 

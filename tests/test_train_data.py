@@ -5,7 +5,8 @@ import torch
 
 from cvd.losses import stereo_losses, warp_horizontal
 from cvd.models.pydnet import PyDNet
-from cvd.train_prior import RgbdViews, StereoPairs, SyntheticViews, TrainPriorConfig, batch_loss, train_prior
+from cvd.train_prior import (InProcess, Prefetch, RgbdViews, StereoPairs, SyntheticViews, TrainPriorConfig, batch_loss,
+                             train_prior)
 from tests.helpers import render_stereo_drive
 
 
@@ -78,3 +79,15 @@ def test_train_prior_stereo_runs_resumes_and_writes_weights(tmp_path):
     final = train_prior(cfg, resume=True, progress=False)
     assert np.isfinite(final["stereo_loss"])
     assert (tmp_path / "run" / "weights.safetensors").is_file()
+
+
+def test_prefetch_hands_out_the_in_process_batches_and_states():
+    streams = [SyntheticViews(seed=5, width=128, height=64, views_per_scene=2, pool=1) for _ in range(2)]
+    ahead, here = Prefetch(streams[0], 2), InProcess(streams[1], 2)
+    try:
+        for _ in range(3):
+            (x1, d1), (x2, d2) = ahead.batch(), here.batch()
+            assert torch.equal(x1, x2) and torch.equal(d1, d2)
+            assert ahead.state == here.state
+    finally:
+        ahead.close()

@@ -26,7 +26,7 @@ def state_checksum(state: dict[str, torch.Tensor]) -> str:
     for name in sorted(state):
         t = state[name].detach().cpu().contiguous()
         h.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
 
 
@@ -75,6 +75,10 @@ def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
 def load_into(model: torch.nn.Module, path: Path) -> dict:
     """Load weights from ``path`` into ``model``; returns the metadata."""
     state, meta = read_weights(path)
+    arch = meta.get("architecture")
+    if arch and arch != type(model).__name__:
+        raise CvdError(f"weights {path} are for {arch}, not {type(model).__name__}",
+                       hint="pass the --prior these weights were trained for (see their metadata)")
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:

@@ -1,0 +1,62 @@
+"""What every depth prior shares: the disparity convention and size-agnostic prediction.
+
+Output convention: each head's sigmoid is a *normalised disparity* ``s`` in (0, 1),
+and :func:`disparity_to_depth` maps it to depth ``1 / (MIN_DISP + (MAX_DISP - MIN_DISP) s)``,
+i.e. depth in [0.1, 100] in network units. The shipped priors are trained so that
+the median depth of an image is about 1 network unit; the true scale is unknown
+and is fixed later from structure from motion.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+MIN_DISP, MAX_DISP = 0.01, 10.0
+
+
+def disparity_to_depth(disp: torch.Tensor) -> torch.Tensor:
+    """Normalised disparity (sigmoid output) to depth in network units."""
+    return 1.0 / (MIN_DISP + (MAX_DISP - MIN_DISP) * disp)
+
+
+def depth_to_disparity(depth: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`disparity_to_depth` (clamped into the valid range)."""
+    return ((1.0 / depth - MIN_DISP) / (MAX_DISP - MIN_DISP)).clamp(1e-6, 1 - 1e-6)
+
+
+class DepthNet(nn.Module):
+    """A monocular depth prior.
+
+    Subclasses set ``multiple`` (input sides must be multiples of it), keep their
+    encoder in ``self.encoder`` (fine-tuning can freeze it) and return from
+    ``forward`` the multi-scale normalised disparities, finest first, the finest
+    at half the input resolution: a list of (B, 1, H/2, W/2), (B, 1, H/4, W/4), ...
+    """
+
+    multiple: int = 64
+    encoder: nn.Module
+
+    def predict_disparity(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) RGB in [0, 1], any size -> (B, 1, H, W) normalised disparity (finest head, upsampled)."""
+        H, W = image.shape[-2:]
+        ph, pw = (-H) % self.multiple, (-W) % self.multiple
+        x = F.pad(image, (0, pw, 0, ph), mode="replicate") if ph or pw else image
+        disp = self.forward(x.contiguous(memory_format=torch.channels_last))[0]
+        disp = F.interpolate(disp, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return disp[..., :H, :W]
+
+    def predict_depth(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> (B, H, W) depth in network units."""
+        return disparity_to_depth(self.predict_disparity(image))[:, 0]
+
+
+def freeze_batch_norm(model: nn.Module) -> None:
+    """Put every BatchNorm layer in eval mode with frozen affine parameters: fine-tuning on one
+    video in small batches must not overwrite statistics learnt from many scenes."""
+    for m in model.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.eval()
+            for p in m.parameters():
+                p.requires_grad_(False)

@@ -52,15 +52,16 @@ def _cmd_eval(args) -> int:
 
 
 def _cmd_train_prior(args) -> int:
-    from .train_prior import TrainPriorConfig, train_prior
+    from .train_prior import TrainPriorConfig, format_validation, train_prior
 
     w, h = args.size
-    cfg = TrainPriorConfig(prior=args.prior, data=args.data, data_dir=args.data_dir, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                           width=w, height=h, val_every=args.val_every, seed=args.seed, threads=args.threads,
-                           data_workers=args.data_workers, device=args.device, init=args.weights, command="cvd " + " ".join(sys.argv[1:]))
+    cfg = TrainPriorConfig(prior=args.prior, data=args.data, data_dir=args.data_dir, out=args.out, steps=args.steps,
+                           batch_size=args.batch_size, lr=args.lr, width=w, height=h, val_every=args.val_every,
+                           seed=args.seed, threads=args.threads, poses_from=args.poses_from, hfov=args.hfov,
+                           data_workers=args.data_workers, device=args.device, init=args.weights,
+                           command="cvd " + " ".join(sys.argv[1:]))
     final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
-    print(f"weights: {cfg.out / 'weights.safetensors'}  validation abs_rel {final['abs_rel']:.4f} "
-          f"delta1 {final['delta1']:.3f} (constant depth {final['constant_abs_rel']:.4f})")
+    print(f"weights: {cfg.out / 'weights.safetensors'}  {format_validation(final)}")
     return 0
 
 
@@ -271,12 +272,18 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Train a depth prior; checkpoints every 50 steps into --out, --resume continues.")
     p.add_argument("--prior", default="pydnet", choices=list(PRIORS),
                    help="architecture: pydnet (2.0 M parameters), fastmde (4.2 M), lapdepth-lite (3.3 M) (default: pydnet)")
-    p.add_argument("--data", default="synthetic", choices=["synthetic", "rgbd", "stereo"],
+    p.add_argument("--data", default="synthetic", choices=["synthetic", "rgbd", "stereo", "video"],
                    help="training data: 'synthetic' streams random rendered scenes (default); 'rgbd' reads "
                         "DATA_DIR/frames (or rgb) + DATA_DIR/depth (.npy, or 16-bit png in mm); 'stereo' reads "
                         "rectified pairs in the KITTI raw layout (image_02/data + image_03/data) and trains "
-                        "self-supervised (Monodepth losses)")
-    p.add_argument("data_dir", type=Path, nargs="?", default=None, help="dataset folder for --data rgbd|stereo")
+                        "self-supervised (Monodepth losses); 'video' trains self-supervised on frame triplets of "
+                        "the videos, image folders and cvd result folders under DATA_DIR (Monodepth2 losses)")
+    p.add_argument("data_dir", type=Path, nargs="?", default=None, help="dataset folder for --data rgbd|stereo|video")
+    p.add_argument("--poses-from", default="network", choices=["network", "sfm"],
+                   help="--data video: camera motion from a pose network trained alongside (default), or from "
+                        "the SfM poses of cvd result folders under DATA_DIR (e.g. the output of cvd batch)")
+    p.add_argument("--hfov", type=float, default=60.0,
+                   help="--data video: horizontal field of view of clips without cameras.json (default: 60)")
     p.add_argument("--out", type=Path, default=Path("runs/prior"), help="run folder (default: runs/prior)")
     p.add_argument("--steps", type=int, default=4000, help="optimiser steps (default: 4000)")
     p.add_argument("--batch-size", type=int, default=8, help="images per step (default: 8)")

@@ -100,7 +100,7 @@ def sfm_size(width: int, height: int, long_side: int) -> tuple[int, int]:
     return round(width * scale), round(height * scale)
 
 
-class _Source:
+class FrameSource:
     """Frames of a video file or an image folder, in order, with timestamps."""
 
     def __init__(self, path: Path, folder_fps: float):
@@ -204,7 +204,7 @@ def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) 
     """Run (or reuse) the frames stage; returns the frames and the stage key."""
     _validate(cfg)
     input_path = Path(input_path)
-    source = _Source(input_path, cfg.folder_fps)
+    source = FrameSource(input_path, cfg.folder_fps)
     stage = StageDir(work, "frames")
     key = fingerprint("frames", cfg, input_fingerprint(input_path))
     if stage.is_done(key):

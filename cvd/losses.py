@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from .geometry import in_image, pixel_grid, reproject, sample
+from .models.base import disparity_to_depth, disparity_to_inverse_depth
 
 
 def scale_invariant_log_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, lam: float = 0.85) -> torch.Tensor:
@@ -128,10 +129,15 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sx + sy + c2))
 
 
+def photometric_error(reconstructed: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """Per pixel alpha * (1 - SSIM) / 2 + (1 - alpha) * L1, averaged over channels: (B, C, H, W) -> (B, 1, H, W)."""
+    s = ((1 - ssim(reconstructed, target)) / 2).clamp(0, 1).mean(1, keepdim=True)
+    return alpha * s + (1 - alpha) * (reconstructed - target).abs().mean(1, keepdim=True)
+
+
 def appearance_loss(reconstructed: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
-    """alpha * (1 - SSIM) / 2 + (1 - alpha) * L1, averaged; (B, C, H, W) images."""
-    s = ((1 - ssim(reconstructed, target)) / 2).clamp(0, 1).mean()
-    return alpha * s + (1 - alpha) * (reconstructed - target).abs().mean()
+    """Mean :func:`photometric_error` of (B, C, H, W) images."""
+    return photometric_error(reconstructed, target, alpha).mean()
 
 
 def edge_aware_smoothness(disparity: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
@@ -166,3 +172,44 @@ def stereo_losses(disp_left: torch.Tensor, disp_right: torch.Tensor, left: torch
           + (disp_right - warp_horizontal(disp_left, -disp_right)).abs().mean())
     return {"appearance": appearance, "smoothness": smooth, "left_right": lr,
             "total": appearance + smoothness_weight * smooth + lr_weight * lr}
+
+
+def monocular_video_losses(disparities: list[torch.Tensor], target: torch.Tensor, sources: list[torch.Tensor],
+                           K: torch.Tensor, source_from_target: list[torch.Tensor],
+                           smoothness_weight: float = 1e-3) -> dict[str, torch.Tensor]:
+    """Monodepth2-style self-supervision of a target frame by its neighbours, averaged over scales.
+
+    Every scale's disparity is upsampled to the input size; each source is warped into the
+    target with the depth and relative pose; the photometric error (0.85 SSIM + 0.15 L1) takes
+    the per-pixel minimum over sources, and pixels whose un-warped error is lower (no motion
+    relative to the camera) are auto-masked. Edge-aware smoothness of the mean-normalised
+    inverse depth at each scale's own resolution, weighted by ``smoothness_weight`` / 2^scale.
+
+    Args:
+        disparities: normalised disparities (B, 1, h_k, w_k), finest first; target: (B, 3, H, W);
+        sources: (B, 3, H, W) each; K: (B, 3, 3) at (H, W); source_from_target: (B, 4, 4) each.
+    Returns:
+        photometric, smoothness, their weighted ``total`` and ``auto_mask`` (share of pixels kept).
+    """
+    H, W = target.shape[-2:]
+    identity = torch.cat([photometric_error(s, target) for s in sources], 1).amin(1, keepdim=True)
+    identity = identity + 1e-5 * torch.randn_like(identity)  # break ties on static pixels (Monodepth2)
+    photo_total = smooth_total = kept_total = target.new_zeros(())
+    for level, disp in enumerate(disparities):
+        depth = disparity_to_depth(F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False))[:, 0]
+        errors = []
+        for src, T in zip(sources, source_from_target):
+            uv, z = reproject(depth, K, K, T)
+            err = photometric_error(sample(src, uv), target)
+            errors.append(torch.where(((z > 0) & in_image(uv, H, W))[:, None], err, torch.full_like(err, 1e3)))
+        reprojection = torch.cat(errors, 1).amin(1, keepdim=True)
+        keep = (reprojection < identity).to(target.dtype)
+        photo_total = photo_total + (reprojection * keep).sum() / keep.sum().clamp(min=1)
+        inverse = disparity_to_inverse_depth(disp)
+        small = F.interpolate(target, size=disp.shape[-2:], mode="area")
+        smooth_total = smooth_total + edge_aware_smoothness(inverse / inverse.mean((2, 3), keepdim=True), small) / 2**level
+        kept_total = kept_total + keep.mean()
+    n = len(disparities)
+    photo, smooth = photo_total / n, smooth_total / n
+    return {"photometric": photo, "smoothness": smooth, "auto_mask": kept_total / n,
+            "total": photo + smoothness_weight * smooth}

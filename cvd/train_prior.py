@@ -4,6 +4,8 @@
 renderer (scene kind, layout, textures, lighting, camera height, field of view,
 noise and colour all vary) and supervises with a scale-invariant log-depth loss
 plus multi-scale gradient matching. This makes the shipped default weights.
+``--data rgbd`` and ``--data stereo`` read datasets; ``--data video`` adapts a prior
+to a folder of the user's own clips without labels (Monodepth2-style self-supervision).
 """
 
 from __future__ import annotations
@@ -26,13 +28,16 @@ from tqdm import tqdm
 
 from .device import select_device
 from .errors import CvdError
-from .frames import natural_key
-from .losses import (STEREO_MAX_DISPARITY, downsample_depth, gradient_matching_loss, scale_invariant_log_loss,
+from .frames import IMAGE_SUFFIXES as FRAME_SUFFIXES, VIDEO_SUFFIXES, FrameSource, natural_key
+from .geometry import relative_pose, rescale_intrinsics
+from .losses import (STEREO_MAX_DISPARITY, downsample_depth, gradient_matching_loss, monocular_video_losses,
+                     scale_invariant_log_loss,
                      stereo_losses)
 from .models import build_prior
 from .models.base import DepthNet, disparity_to_depth
+from .models.posenet import PoseNet
 from .models.weights import load_into, save_weights
-from .result import read_image
+from .result import ResultFolder, read_image
 from .synth.camera import intrinsics_from_fov, rotation
 from .synth.render import Renderer
 from .synth.scenes import SCENES, build_scene
@@ -42,7 +47,11 @@ from .synth.scenes import SCENES, build_scene
 TRAIN_SEED_BASE = 10_000_000
 VAL_SEED_BASE = 5_000_000
 SCENE_WEIGHTS = (0.4, 0.3, 0.3)
-DATA_MODES = ("synthetic", "rgbd", "stereo")
+DATA_MODES = ("synthetic", "rgbd", "stereo", "video")
+POSE_SOURCES = ("network", "sfm")
+VIDEO_FPS = 10.0  # videos are read at about this rate, so that neighbouring frames move enough
+MAX_CLIP_FRAMES = 1000
+VIDEO_SMOOTHNESS = 1e-3  # Monodepth2's weight
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 SMOOTHNESS_WEIGHT, LEFT_RIGHT_WEIGHT = 0.1, 1.0  # Monodepth's weights, at every output scale
 HELD_OUT = 0.1  # share of an rgbd / stereo folder kept for validation
@@ -66,6 +75,8 @@ class TrainPriorConfig:
     checkpoint_every: int = 50
     seed: int = 0
     threads: int = 0
+    poses_from: str = "network"
+    hfov: float = 60.0
     data_workers: int = 1
     device: str = "auto"
     init: Path | None = None
@@ -79,6 +90,8 @@ class TrainPriorConfig:
             raise CvdError("--steps and --batch-size must be positive")
         if self.data not in DATA_MODES:
             raise CvdError(f"unknown --data {self.data!r}", hint=f"use one of {', '.join(DATA_MODES)}")
+        if self.poses_from not in POSE_SOURCES:
+            raise CvdError(f"unknown --poses-from {self.poses_from!r}", hint=f"use one of {', '.join(POSE_SOURCES)}")
         if self.data != "synthetic" and self.data_dir is None:
             raise CvdError(f"--data {self.data} needs a folder", hint=f"cvd train-prior --data {self.data} DIR ...")
 
@@ -205,6 +218,92 @@ class StereoPairs(_FolderSource):
         return _to_batch(lefts), _to_batch(rights)
 
 
+class VideoTriplets(_FolderSource):
+    """Frame triplets (t - 1, t, t + 1) from the clips under DIR, for self-supervision: video files
+    (read at about ``VIDEO_FPS``), image folders and cvd result folders (``frames/`` +
+    ``cameras.json``, e.g. the output of ``cvd batch``). Frames are kept in memory at the training
+    size, at most ``MAX_CLIP_FRAMES`` per clip. K comes from a result folder's cameras, else from
+    ``hfov``. With ``poses_from="sfm"`` only result folders count, triplets need three registered
+    frames, and the poses' translation is divided by the clip's median depth so that it matches the
+    network's units. The last ``HELD_OUT`` share of each clip's triplets is the validation split."""
+
+    def __init__(self, root: Path, seed: int, width: int, height: int, split: str = "train",
+                 poses_from: str = "network", hfov: float = 60.0):
+        root = Path(root)
+        self.clips, triplets = [], []
+        for path in self._clip_paths(root, poses_from == "sfm"):
+            clip = self._load(path, width, height, hfov, poses_from == "sfm")
+            ok = clip["registered"]
+            centre = [t for t in range(1, len(ok) - 1) if ok[t - 1] and ok[t] and ok[t + 1]]
+            if centre:
+                triplets += [(len(self.clips), t) for t in held_out_split(centre, split)]
+                self.clips.append(clip)
+        if len(triplets) < 1:
+            raise CvdError(f"{root} holds no clip with 3 consecutive usable frames",
+                           hint="expected videos, image folders or cvd result folders"
+                                + (" (registered frames, from cvd process)" if poses_from == "sfm" else ""))
+        super().__init__(triplets, seed, width, height)
+        self.flip = poses_from == "network"  # a mirrored clip needs mirrored SfM poses; the pose network learns them
+
+    @staticmethod
+    def _clip_paths(root: Path, results_only: bool) -> list[Path]:
+        results = sorted({p.parent for p in root.rglob("cameras.json") if (p.parent / "frames").is_dir()})
+        if results_only:
+            return results
+        inside = lambda p: any(r in p.parents or r == p for r in results)
+        videos = [p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES and not inside(p)]
+        folders = [p for p in root.rglob("*") if p.is_dir() and not inside(p)
+                   and sum(f.suffix.lower() in FRAME_SUFFIXES for f in p.iterdir()) >= 3]
+        if root.is_dir() and not inside(root) and sum(f.suffix.lower() in FRAME_SUFFIXES for f in root.iterdir()) >= 3:
+            folders.append(root)
+        return sorted(results + videos + folders, key=lambda p: natural_key(str(p)))
+
+    @staticmethod
+    def _load(path: Path, width: int, height: int, hfov: float, with_poses: bool) -> dict:
+        size = (width, height)
+        if (path / "cameras.json").is_file():
+            result = ResultFolder(path)
+            cams = result.read_cameras()
+            frames = [cv2.resize(result.read_frame(f.name), size, interpolation=cv2.INTER_AREA)
+                      for f in cams.frames[:MAX_CLIP_FRAMES]]
+            K = rescale_intrinsics(cams.frames[0].K, (cams.width, cams.height), size)
+            registered = np.array([f.registered for f in cams.frames[:len(frames)]])
+            poses = np.stack([f.cam_from_world for f in cams.frames[:len(frames)]])
+            if with_poses:
+                depth = np.concatenate([result.read_depth(f.name)[::4, ::4].ravel() for f in cams.frames[:len(frames):10]])
+                poses[:, :3, 3] /= np.median(depth[depth > 0])
+        else:
+            source = FrameSource(path, VIDEO_FPS)
+            step = max(1, round(source.fps / VIDEO_FPS))
+            frames = [cv2.resize(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), size, interpolation=cv2.INTER_AREA)
+                      for _, img in source.read(list(range(0, source.count, step))[:MAX_CLIP_FRAMES])]
+            K = intrinsics_from_fov(width, height, hfov)
+            registered = np.ones(len(frames), bool)
+            poses = np.repeat(np.eye(4)[None], len(frames), 0)
+        return {"frames": np.stack(frames), "K": K.astype(np.float32), "poses": poses.astype(np.float32),
+                "registered": registered}
+
+    def batch(self, n: int, augment: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(n, 3, 3, H, W) frames (t - 1, t, t + 1) in [0, 1], (n, 3, 3) K and (n, 3, 4, 4) cam_from_world
+        (identity without SfM poses). Augmented: one colour change per triplet; half mirrored when poses
+        come from the pose network."""
+        frames, Ks, poses = [], [], []
+        for k in self._picks(n, augment):
+            c, t = self.items[k]
+            clip = self.clips[c]
+            imgs = [clip["frames"][i].astype(np.float32) / 255 for i in (t - 1, t, t + 1)]
+            K = clip["K"].copy()
+            if augment:
+                imgs = augment_colour(imgs, self.rng)
+                if self.flip and self.rng.random() < 0.5:
+                    imgs = [np.ascontiguousarray(i[:, ::-1]) for i in imgs]
+                    K[0, 2] = self.size[0] - 1 - K[0, 2]
+            frames.append(np.stack(imgs).transpose(0, 3, 1, 2))
+            Ks.append(K)
+            poses.append(clip["poses"][t - 1:t + 2])
+        return torch.from_numpy(np.stack(frames)), torch.from_numpy(np.stack(Ks)), torch.from_numpy(np.stack(poses))
+
+
 class SyntheticViews:
     """An endless, seedable stream of rendered (image, depth) training views."""
 
@@ -271,8 +370,7 @@ def _produce(stream, n: int, out: "multiprocessing.Queue") -> None:
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     while True:
-        a, b = stream.batch(n)
-        out.put(((a.numpy(), b.numpy()), stream.state()))
+        out.put((tuple(t.numpy() for t in stream.batch(n)), stream.state()))
 
 
 class Prefetch:
@@ -287,11 +385,11 @@ class Prefetch:
         self._proc = ctx.Process(target=_produce, args=(stream, n, self._queue), daemon=True)
         self._proc.start()
 
-    def batch(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def batch(self) -> tuple[torch.Tensor, ...]:
         while True:
             try:
-                (a, b), self.state = self._queue.get(timeout=5)
-                return torch.from_numpy(a), torch.from_numpy(b)
+                arrays, self.state = self._queue.get(timeout=5)
+                return tuple(torch.from_numpy(a) for a in arrays)
             except queue.Empty:
                 if not self._proc.is_alive():
                     raise CvdError(f"the data worker stopped (exit code {self._proc.exitcode})",
@@ -312,7 +410,7 @@ class InProcess:
     def state(self) -> dict:
         return self.stream.state()
 
-    def batch(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def batch(self) -> tuple[torch.Tensor, ...]:
         return self.stream.batch(self.n)
 
     def close(self) -> None:
@@ -350,22 +448,43 @@ def stereo_loss(model: DepthNet, left: torch.Tensor, right: torch.Tensor) -> tor
     return total
 
 
-def batch_loss(data: str, model: DepthNet, batch: tuple[torch.Tensor, torch.Tensor], device) -> torch.Tensor:
+def video_loss(model: DepthNet, pose_net: PoseNet | None, frames: torch.Tensor, K: torch.Tensor,
+               poses: torch.Tensor) -> torch.Tensor:
+    """Self-supervision of the middle frame of (B, 3, 3, H, W) triplets by its neighbours, with motion
+    from ``pose_net``, or from (B, 3, 4, 4) SfM ``poses`` when it is None."""
+    target, sources = frames[:, 1], [frames[:, 0], frames[:, 2]]
+    if pose_net is not None:
+        motion = [pose_net(target, src) for src in sources]
+    else:
+        motion = [relative_pose(poses[:, 1], poses[:, k]) for k in (0, 2)]
+    outputs = model(target.contiguous(memory_format=torch.channels_last))
+    return monocular_video_losses(outputs, target, sources, K, motion, VIDEO_SMOOTHNESS)["total"]
+
+
+def batch_loss(data: str, model: DepthNet, batch: tuple[torch.Tensor, ...], device,
+               pose_net: PoseNet | None = None) -> torch.Tensor:
     """The training loss of one batch for a data mode."""
-    a, b = (t.to(device) for t in batch)
+    batch = [t.to(device) for t in batch]
     if data == "stereo":
-        return stereo_loss(model, a, b)
-    return supervised_loss(model(a.contiguous(memory_format=torch.channels_last)), b)
+        return stereo_loss(model, *batch)
+    if data == "video":
+        return video_loss(model, pose_net, *batch)
+    return supervised_loss(model(batch[0].contiguous(memory_format=torch.channels_last)), batch[1])
 
 
 @torch.no_grad()
-def validate_stereo(model: DepthNet, left: torch.Tensor, right: torch.Tensor, device) -> dict:
-    """Mean stereo loss on held-out pairs."""
-    model.eval()
-    losses = [stereo_loss(model, left[k:k + 8].to(device), right[k:k + 8].to(device)).item()
-              for k in range(0, len(left), 8)]
-    model.train()
-    return {"stereo_loss": float(np.mean(losses))}
+def validate_self_supervised(data: str, model: DepthNet, batch: tuple[torch.Tensor, ...], device,
+                             pose_net: PoseNet | None = None) -> dict:
+    """Mean held-out loss of the stereo or video mode (no depth labels there), e.g. ``{"video_loss": ...}``."""
+    nets = [m for m in (model, pose_net) if m is not None]
+    for m in nets:
+        m.eval()
+    torch.manual_seed(0)  # the auto-mask's tie-breaking noise
+    losses = [batch_loss(data, model, [t[k:k + 8] for t in batch], device, pose_net).item()
+              for k in range(0, len(batch[0]), 8)]
+    for m in nets:
+        m.train()
+    return {f"{data}_loss": float(np.mean(losses))}
 
 
 @torch.no_grad()
@@ -388,32 +507,42 @@ def validate(model: DepthNet, images: torch.Tensor, depths: torch.Tensor, device
     return {"abs_rel": float(np.mean(errs)), "delta1": float(np.mean(d1s)), "constant_abs_rel": float(np.mean(base))}
 
 
-def _validation_set(cfg: TrainPriorConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Held-out (images, depths) -- or (left, right) for stereo -- cached in ``OUT/validation.npz``."""
+def _data_source(cfg: TrainPriorConfig, split: str, seed: int):
+    """The dataset of a folder-based mode, for one split."""
+    if cfg.data == "video":
+        return VideoTriplets(cfg.data_dir, seed, cfg.width, cfg.height, split, cfg.poses_from, cfg.hfov)
+    return (RgbdViews if cfg.data == "rgbd" else StereoPairs)(cfg.data_dir, seed, cfg.width, cfg.height, split)
+
+
+def _validation_set(cfg: TrainPriorConfig) -> tuple[torch.Tensor, ...]:
+    """The held-out batch -- (images, depths), (left, right) or (frames, K, poses) -- cached in ``OUT/validation.npz``."""
     path = cfg.out / "validation.npz"
     if path.is_file():
         z = np.load(path)
-        a, b = ("a", "b") if "a" in z.files else ("images", "depths")  # runs started before stereo support
-        return torch.from_numpy(z[a]), torch.from_numpy(z[b])
+        if "images" in z.files:  # runs started before stereo support
+            return torch.from_numpy(z["images"]), torch.from_numpy(z["depths"])
+        names = ["a", "b"] if "a" in z.files else sorted(z.files, key=natural_key)
+        return tuple(torch.from_numpy(z[k]) for k in names)
     if cfg.data == "synthetic":
         stream = SyntheticViews(seed=12345, width=cfg.width, height=cfg.height, views_per_scene=4, seed_base=VAL_SEED_BASE)
-        a, b = stream.batch(cfg.val_views)
+        batch = stream.batch(cfg.val_views)
     else:
-        source = (RgbdViews if cfg.data == "rgbd" else StereoPairs)(cfg.data_dir, 0, cfg.width, cfg.height, "val")
-        a, b = source.batch(min(cfg.val_views, len(source.items)), augment=False)
-    np.savez_compressed(path, a=a.numpy(), b=b.numpy())
-    return a, b
+        source = _data_source(cfg, "val", 0)
+        batch = source.batch(min(cfg.val_views, len(source.items)), augment=False)
+    np.savez_compressed(path, *[t.numpy() for t in batch])
+    return batch
 
 
 def _training_stream(cfg: TrainPriorConfig):
     if cfg.data == "synthetic":
         return SyntheticViews(cfg.seed, cfg.width, cfg.height, cfg.views_per_scene)
-    return (RgbdViews if cfg.data == "rgbd" else StereoPairs)(cfg.data_dir, cfg.seed, cfg.width, cfg.height, "train")
+    return _data_source(cfg, "train", cfg.seed)
 
 
-def _format_validation(val: dict) -> str:
-    if "stereo_loss" in val:
-        return f"val stereo_loss {val['stereo_loss']:.4f}"
+def format_validation(val: dict) -> str:
+    for key in ("stereo_loss", "video_loss"):
+        if key in val:
+            return f"val {key} {val[key]:.4f}"
     return f"val abs_rel {val['abs_rel']:.4f} delta1 {val['delta1']:.3f} (constant depth {val['constant_abs_rel']:.4f})"
 
 
@@ -424,14 +553,14 @@ def _lr_factor(step: int, total: int) -> float:
     return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(step / total, 1.0)))
 
 
-def _save_checkpoint(path: Path, model, opt, step: int, data_state: dict, history: list) -> None:
+def _save_checkpoint(path: Path, nets: dict, opt, step: int, data_state: dict, history: list) -> None:
     tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+    torch.save({**{k: m.state_dict() for k, m in nets.items()}, "optimizer": opt.state_dict(), "step": step,
                 "data": json.dumps(data_state), "history": json.dumps(history)}, tmp)
     os.replace(tmp, path)
 
 
-def _train_steps(cfg: TrainPriorConfig, model, opt, source, start: int, history: list, val: tuple, check,
+def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, history: list, check,
                  log, bar, ckpt_path: Path, device) -> None:
     """Optimiser steps ``start .. cfg.steps``: validate every ``val_every``, checkpoint every ``checkpoint_every``."""
     t0 = time.time()
@@ -439,24 +568,24 @@ def _train_steps(cfg: TrainPriorConfig, model, opt, source, start: int, history:
     for step in range(start, cfg.steps):
         for g in opt.param_groups:
             g["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
-        loss = batch_loss(cfg.data, model, source.batch(), device)
+        loss = batch_loss(cfg.data, nets["model"], source.batch(), device, nets.get("pose_net"))
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_([p for m in nets.values() for p in m.parameters()], 1.0)
         opt.step()
         running = loss.item() if running is None else 0.95 * running + 0.05 * loss.item()
         bar.set_postfix(loss=f"{running:.4f}")
         bar.update(1)
         done = step + 1
         if done % cfg.val_every == 0 or done == cfg.steps:
-            numbers = check(model, *val, device)
+            numbers = check()
             entry = {"step": done, "loss": running, "seconds": round(time.time() - t0, 1), **numbers}
             history.append(entry)
             log.write(json.dumps(entry) + "\n")
             log.flush()
-            bar.write(f"step {done}: loss {running:.4f} {_format_validation(numbers)}")
+            bar.write(f"step {done}: loss {running:.4f} {format_validation(numbers)}")
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            _save_checkpoint(ckpt_path, model, opt, done, source.state, history)
+            _save_checkpoint(ckpt_path, nets, opt, done, source.state, history)
 
 
 def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = True) -> dict:
@@ -470,11 +599,15 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     model = build_prior(cfg.prior).to(device, memory_format=torch.channels_last)  # 1.8x faster on CPU than NCHW
     if cfg.init:
         load_into(model, cfg.init)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    nets = {"model": model}
+    if cfg.data == "video" and cfg.poses_from == "network":
+        nets["pose_net"] = PoseNet().to(device)
+    opt = torch.optim.Adam([p for m in nets.values() for p in m.parameters()], lr=cfg.lr)
     start, history = 0, []
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
-        model.load_state_dict(ck["model"])
+        for k, m in nets.items():
+            m.load_state_dict(ck[k])
         opt.load_state_dict(ck["optimizer"])
         start = int(ck["step"])
         stream.load_state(json.loads(ck["data"]))
@@ -482,22 +615,27 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     elif ckpt_path.is_file():
         raise CvdError(f"{cfg.out} already holds a training run", hint="pass --resume to continue it, or choose another --out")
     (cfg.out / "config.json").write_text(json.dumps({k: str(v) for k, v in asdict(cfg).items()}, indent=1))
-    val_a, val_b = _validation_set(cfg)
-    check = validate_stereo if cfg.data == "stereo" else validate
+    val = _validation_set(cfg)
+    if cfg.data in ("stereo", "video"):
+        check = lambda: validate_self_supervised(cfg.data, model, val, device, nets.get("pose_net"))
+    else:
+        check = lambda: validate(model, *val, device)
     log = open(cfg.out / "log.jsonl", "a")
     bar = tqdm(total=cfg.steps, initial=start, desc="train-prior", unit="step", disable=not progress)
-    model.train()
     source = Prefetch(stream, cfg.batch_size) if cfg.data_workers > 0 else InProcess(stream, cfg.batch_size)
     try:
-        _train_steps(cfg, model, opt, source, start, history, (val_a, val_b), check, log, bar, ckpt_path, device)
+        for m in nets.values():
+            m.train()
+        _train_steps(cfg, nets, opt, source, start, history, check, log, bar, ckpt_path, device)
     finally:
         source.close()
     bar.close()
-    final = history[-1] if history else check(model, val_a, val_b, device)
+    final = history[-1] if history else check()
     save_weights(model, cfg.out / "weights.safetensors", {
         "architecture": type(model).__name__, "prior": cfg.prior, "parameters": sum(p.numel() for p in model.parameters()),
         "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""), "steps": cfg.steps,
         "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
+        **({"poses_from": cfg.poses_from} if cfg.data == "video" else {}),
         "validation": final, "history": history, "date": time.strftime("%Y-%m-%d"),
     })
     return final

@@ -18,7 +18,12 @@ MIN_DISP, MAX_DISP = 0.01, 10.0
 
 def disparity_to_depth(disp: torch.Tensor) -> torch.Tensor:
     """Normalised disparity (sigmoid output) to depth in network units."""
-    return 1.0 / (MIN_DISP + (MAX_DISP - MIN_DISP) * disp)
+    return 1.0 / disparity_to_inverse_depth(disp)
+
+
+def disparity_to_inverse_depth(disp: torch.Tensor) -> torch.Tensor:
+    """Normalised disparity to inverse depth (1 / network units); the reciprocal of :func:`disparity_to_depth`."""
+    return MIN_DISP + (MAX_DISP - MIN_DISP) * disp
 
 
 def depth_to_disparity(depth: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,87 @@
+"""Self-supervised training on monocular video (``cvd train-prior --data video``)."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from cvd.errors import CvdError
+from cvd.geometry import relative_pose
+from cvd.losses import monocular_video_losses
+from cvd.models.base import depth_to_disparity
+from cvd.models.posenet import PoseNet
+from cvd.models.pydnet import PyDNet
+from cvd.train_prior import TrainPriorConfig, VideoTriplets, batch_loss, train_prior
+from tests.helpers import write_video
+
+
+def _triplet(clip, t):
+    """Frames (1, 3, H, W) x 3, true depth (H, W), K and poses of frames t-1, t, t+1 of a rendered clip."""
+    cams = clip.read_cameras().frames
+    img = lambda k: torch.from_numpy(clip.read_frame(cams[k].name)).permute(2, 0, 1)[None].float() / 255
+    poses = [torch.from_numpy(cams[k].cam_from_world)[None].float() for k in (t - 1, t, t + 1)]
+    K = torch.from_numpy(cams[t].K)[None].float()
+    return [img(t - 1), img(t), img(t + 1)], torch.from_numpy(clip.read_depth(cams[t].name)), K, poses
+
+
+def test_video_loss_is_lowest_for_the_true_depth_and_motion(room_clip):
+    (prev, target, nxt), depth, K, (p0, p1, p2) = _triplet(room_clip, 5)
+    motion = [relative_pose(p1, p0), relative_pose(p1, p2)]
+
+    def loss(d, m=motion):
+        disp = depth_to_disparity(d)[None, None]
+        return monocular_video_losses([disp], target, [prev, nxt], K, m)
+
+    true = loss(depth)
+    assert true["photometric"].item() < 0.05 and true["auto_mask"].item() > 0.5
+    assert loss(depth * 1.5)["photometric"].item() > 1.5 * true["photometric"].item()
+    still = [torch.eye(4)[None], torch.eye(4)[None]]
+    assert loss(depth, still)["photometric"].item() > 1.5 * true["photometric"].item()
+    smooth = loss(torch.full_like(depth, depth.mean()))["smoothness"].item()
+    assert smooth < 1e-6 < true["smoothness"].item()
+
+
+def test_triplets_from_result_folders_videos_and_image_folders(room_clip, tmp_path):
+    shutil.copytree(room_clip.root, tmp_path / "data" / "rendered")
+    frames = [room_clip.read_frame(f.name)[..., ::-1] for f in room_clip.read_cameras().frames]
+    write_video(tmp_path / "data" / "phone.mp4", frames, fps=10)
+    sfm = VideoTriplets(tmp_path / "data", 0, 128, 64, poses_from="sfm")
+    assert len(sfm.clips) == 1 and len(sfm.items) == 16  # 18 centres, 2 held out
+    frames_, K, poses = sfm.batch(2)
+    assert frames_.shape == (2, 3, 3, 64, 128) and K.shape == (2, 3, 3) and poses.shape == (2, 3, 4, 4)
+    assert not torch.allclose(poses[:, 0], poses[:, 1])
+    both = VideoTriplets(tmp_path / "data", 0, 128, 64, split="val")
+    assert len(both.clips) == 2 and len(both.items) == 4
+    with pytest.raises(CvdError, match="no clip"):
+        VideoTriplets(tmp_path / "data" / "missing", 0, 128, 64)
+
+
+@pytest.mark.parametrize("poses_from", ["network", "sfm"])
+def test_video_steps_lower_the_loss(room_clip, poses_from):
+    torch.manual_seed(0)
+    batch = VideoTriplets(room_clip.root, 0, 128, 64, poses_from=poses_from).batch(2, augment=False)
+    model, pose_net = PyDNet(), PoseNet() if poses_from == "network" else None
+    params = list(model.parameters()) + (list(pose_net.parameters()) if pose_net else [])
+    opt = torch.optim.Adam(params, lr=1e-3)
+    losses = []
+    for _ in range(8):
+        torch.manual_seed(1)  # the same auto-mask noise each step
+        loss = batch_loss("video", model, batch, "cpu", pose_net)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.95 * losses[0]
+
+
+def test_train_prior_on_video_resumes_and_writes_weights(room_clip, tmp_path):
+    cfg = TrainPriorConfig(data="video", data_dir=room_clip.root, out=tmp_path / "run", steps=2, batch_size=2,
+                           width=128, height=64, val_every=1, checkpoint_every=1, threads=1)
+    train_prior(cfg, progress=False)
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert "pose_net" in ck and ck["step"] == 2
+    cfg.steps = 3
+    final = train_prior(cfg, resume=True, progress=False)
+    assert np.isfinite(final["video_loss"])
+    assert (tmp_path / "run" / "weights.safetensors").is_file()

@@ -565,6 +565,16 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
     """Optimiser steps ``start .. cfg.steps``: validate every ``val_every``, checkpoint every ``checkpoint_every``."""
     t0 = time.time()
     running = None
+
+    def record(step: int, loss: float | None) -> None:
+        numbers = check()
+        history.append({"step": step, "loss": loss, "seconds": round(time.time() - t0, 1), **numbers})
+        log.write(json.dumps(history[-1]) + "\n")
+        log.flush()
+        bar.write(f"step {step}: loss {loss if loss is not None else float('nan'):.4f} {format_validation(numbers)}")
+
+    if start == 0:
+        record(0, None)  # the starting point of the validation curve
     for step in range(start, cfg.steps):
         for g in opt.param_groups:
             g["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
@@ -578,12 +588,7 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
         bar.update(1)
         done = step + 1
         if done % cfg.val_every == 0 or done == cfg.steps:
-            numbers = check()
-            entry = {"step": done, "loss": running, "seconds": round(time.time() - t0, 1), **numbers}
-            history.append(entry)
-            log.write(json.dumps(entry) + "\n")
-            log.flush()
-            bar.write(f"step {done}: loss {running:.4f} {format_validation(numbers)}")
+            record(done, running)
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             _save_checkpoint(ckpt_path, nets, opt, done, source.state, history)
 

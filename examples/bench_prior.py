@@ -1,7 +1,8 @@
-"""Benchmark of the PyD-Net prior alone: accuracy on unseen rendered clips, depth ordering on
+"""Benchmark of a depth prior alone: accuracy on unseen rendered clips, depth ordering on
 real KITTI frames, inference speed and memory.
 
     python examples/bench_prior.py --weights cvd/models/weights/pydnet_default.safetensors --out runs/bench_prior
+    python examples/bench_prior.py --prior fastmde --speed-only      # untrained: speed and memory only
 
 Accuracy: per-frame prior depth (``cvd predict``) scored by ``cvd eval`` with one scale per
 sequence, next to a constant-depth baseline under the same alignment, on 60-frame 640x360 clips
@@ -28,6 +29,8 @@ import torch
 
 from cvd.export import colorize
 from cvd.metrics import evaluate
+from cvd.models import PRIORS, build_prior
+from cvd.models.weights import DEFAULT_WEIGHTS
 from cvd.prior import PriorConfig, load_prior, predict_depth
 from cvd.result import ResultFolder, read_image
 
@@ -38,14 +41,14 @@ def cvd(*args):
     subprocess.run([sys.executable, "-m", "cvd.cli", *map(str, args)], check=True, capture_output=True)
 
 
-def accuracy(weights: Path, out: Path, seeds: list[int]) -> list[dict]:
+def accuracy(prior: str, weights: Path, out: Path, seeds: list[int]) -> list[dict]:
     rows = []
     for scene in ("room", "orbit", "street"):
         for seed in seeds:
             gt, pred = out / f"{scene}_{seed}_gt", out / f"{scene}_{seed}_prior"
             if not ResultFolder(gt).is_complete():
                 cvd("synth", gt, "--scene", scene, "--frames", 60, "--seed", seed, "--overwrite", "--quiet")
-            cvd("predict", gt / "frames", "--out", pred, "--weights", weights, "--overwrite", "--quiet")
+            cvd("predict", gt / "frames", "--out", pred, "--prior", prior, "--weights", weights, "--overwrite", "--quiet")
             m = evaluate(pred, gt)
             gts = [ResultFolder(gt).read_depth(f.name) for f in ResultFolder(gt).read_cameras().frames]
             g = np.concatenate([x[x > 0] for x in gts])
@@ -93,21 +96,29 @@ def speed(model, batch: int = PriorConfig.batch_size, runs: int = 10) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--weights", type=Path, required=True)
+    ap.add_argument("--prior", default="pydnet", choices=list(PRIORS))
+    ap.add_argument("--weights", type=Path, default=None, help="default: the shipped weights (pydnet)")
+    ap.add_argument("--speed-only", action="store_true", help="only speed and memory; untrained without --weights")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_prior"))
     ap.add_argument("--seeds", type=int, nargs="+", default=[41, 42, 43])
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    model, _ = load_prior(args.weights)
-    results = {"speed": speed(model), "idle_rss_mb": base}
+    if args.speed_only and args.weights is None and args.prior != "pydnet":
+        model = build_prior(args.prior).to(memory_format=torch.channels_last).eval()
+    else:
+        model, _ = load_prior(args.weights, name=args.prior)
+    params = sum(p.numel() for p in model.parameters())
+    results = {"prior": args.prior, "parameters": params, "speed": speed(model), "idle_rss_mb": base}
     results["inference_increase_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base
-    print(f"inference {results['speed']['fps_384x224']:.1f} frames/s at 384x224 (batch {results['speed']['batch']}); model + batch raise the "
+    print(f"{args.prior}: {params / 1e6:.2f} M parameters; inference {results['speed']['fps_384x224']:.1f} frames/s at 384x224 (batch {results['speed']['batch']}); model + batch raise the "
           f"peak resident memory by {results['inference_increase_mb']:.0f} MB over the idle interpreter ({base:.0f} MB)")
-    results["kitti"] = kitti_ordering(model, args.out / "kitti_contact_sheet.jpg")
-    print(f"KITTI: bottom fifth nearer than top fifth on {results['kitti']}")
-    results["accuracy"] = accuracy(args.weights, args.out, args.seeds)
-    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    if not args.speed_only:
+        results["kitti"] = kitti_ordering(model, args.out / "kitti_contact_sheet.jpg")
+        print(f"KITTI: bottom fifth nearer than top fifth on {results['kitti']}")
+        results["accuracy"] = accuracy(args.prior, args.weights or DEFAULT_WEIGHTS, args.out, args.seeds)
+    name = "results.json" if not args.speed_only else f"speed_{args.prior}.json"
+    (args.out / name).write_text(json.dumps(results, indent=1))
 
 
 if __name__ == "__main__":

@@ -379,7 +379,12 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
         return Reconstruction.load(stage.path), key
     root = stage.begin()
     logging.getLogger("pycolmap").setLevel(logging.WARNING)
-    rec, mapper, diagnostics = _run_colmap(frames, cfg, root, threads if threads > 0 else -1)
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = pycolmap.logging.WARNING  # COLMAP's INFO lines run to thousands per clip
+    try:
+        rec, mapper, diagnostics = _run_colmap(frames, cfg, root, threads if threads > 0 else -1)
+    finally:
+        pycolmap.logging.minloglevel = level
     n = len(frames.frames)
     n_reg = rec.num_reg_images() if rec is not None else 0
     if n_reg < max(2, cfg.min_registered * n):

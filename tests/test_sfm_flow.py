@@ -1,3 +1,4 @@
+import re
 import subprocess
 import sys
 
@@ -96,6 +97,7 @@ def test_rotation_only_clip_stops_with_exit_3(tmp_path):
                         "--stop-after", "sfm", "--quiet"], capture_output=True, text=True, timeout=300)
     assert p.returncode == 3, p.stderr
     assert "cvd: error: structure from motion" in p.stderr and "rotation" in p.stderr
+    assert not re.search(r"^I\d{4}", p.stderr, re.MULTILINE), "COLMAP's INFO log reached the terminal"
     assert (tmp_path / "out" / "work" / "sfm").is_dir()  # kept for inspection
     assert not (tmp_path / "out" / "report.json").exists()
 

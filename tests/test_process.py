@@ -153,3 +153,24 @@ def test_prior_is_aligned_to_the_sfm_scale(clip_run):
         ratios.append(np.median(z / d[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]))
     assert abs(np.median(ratios) - 1) < 0.05  # one clip-wide scale: the median frame is aligned ...
     assert prior.summary["frames_with_scale"] == len(prior.depth)  # ... and every frame sees enough points
+
+
+@pytest.mark.parametrize("name", ["fastmde", "lapdepth-lite"])
+def test_the_other_priors_fine_tune(clip_run, tmp_path, name):
+    from cvd.models import build_prior
+    from cvd.models.weights import save_weights
+
+    gt, result = clip_run
+    torch.manual_seed(0)
+    net = build_prior(name)
+    save_weights(net, tmp_path / "w.safetensors", {"architecture": type(net).__name__})
+    out = tmp_path / "out"
+    shutil.copytree(result.out / "work", out / "work", ignore=shutil.ignore_patterns("prior", "finetune"))
+    config = apply_settings(_fast_config(), {"prior": {"name": name, "weights": str(tmp_path / "w.safetensors")},
+                                             "finetune": {"warm_start_steps": 30, "epochs": 1}}, "test")
+    run = process(gt.frames_dir, out, config, resume=True, progress=False)
+    ft = run.report["stages"]["finetune"]
+    assert run.report["status"] == "complete" and run.report["seconds"]["sfm"] < 1.0  # upstream stages reused
+    assert ft["final"]["total"] < 0.8 * ft["initial"]["total"]
+    prior = evaluate(_prior_folder(run, tmp_path / "prior").root, gt.root)["depth"]["sequence"]["abs_rel"]
+    assert evaluate(out, gt.root)["depth"]["sequence"]["abs_rel"] < 0.7 * prior

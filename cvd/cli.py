@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -204,14 +205,19 @@ def _cmd_export_model(args) -> int:
 
     w, h = args.size
     model, _ = load_prior(args.weights, "cpu", args.prior)
-    export_onnx(model, args.onnx, w, h)
+    unchecked = args.onnx.with_name(args.onnx.name + ".unchecked")  # FILE appears only once it passed
+    try:
+        export_onnx(model, unchecked, w, h)
+        if not args.no_check:
+            diff = onnx_max_difference(unchecked, model, w, h)
+            print(f"onnxruntime vs PyTorch: largest depth difference {diff:.2e}")
+            if diff > 1e-4:
+                raise CvdError(f"the exported graph differs from PyTorch by {diff:.2e} (more than 1e-4)",
+                               hint="report this with the prior and the torch / onnxruntime versions")
+        os.replace(unchecked, args.onnx)
+    finally:
+        unchecked.unlink(missing_ok=True)
     print(f"wrote {args.onnx} ({args.prior}, input 1x3x{h}x{w}, dynamic batch)")
-    if not args.no_check:
-        diff = onnx_max_difference(args.onnx, model, w, h)
-        print(f"onnxruntime vs PyTorch: largest depth difference {diff:.2e}")
-        if diff > 1e-4:
-            raise CvdError(f"the exported graph differs from PyTorch by {diff:.2e} (more than 1e-4)",
-                           hint="report this with the prior and the torch / onnxruntime versions")
     return 0
 
 

@@ -251,11 +251,9 @@ class VideoTriplets(_FolderSource):
         if results_only:
             return results
         inside = lambda p: any(r in p.parents or r == p for r in results)
-        videos = [p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES and not inside(p)]
-        folders = [p for p in root.rglob("*") if p.is_dir() and not inside(p)
-                   and sum(f.suffix.lower() in FRAME_SUFFIXES for f in p.iterdir()) >= 3]
-        if root.is_dir() and not inside(root) and sum(f.suffix.lower() in FRAME_SUFFIXES for f in root.iterdir()) >= 3:
-            folders.append(root)
+        entries = [p for p in [root, *root.rglob("*")] if not inside(p)] if root.is_dir() else []
+        videos = [p for p in entries if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES]
+        folders = [p for p in entries if p.is_dir() and sum(f.suffix.lower() in FRAME_SUFFIXES for f in p.iterdir()) >= 3]
         return sorted(results + videos + folders, key=lambda p: natural_key(str(p)))
 
     @staticmethod

@@ -1,4 +1,4 @@
-"""Small builders shared by tests: clips with special properties."""
+"""Small builders shared by tests: clips with special properties, a short optimisation run."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from cvd.synth.camera import intrinsics_from_fov, rotation
 from cvd.synth.render import Renderer
@@ -70,3 +71,16 @@ def render_stereo_drive(root: Path, pairs: int, width: int, height: int, seed: i
             cv2.imwrite(str(drive / side / "data" / f"{k:010d}.png"),
                         cv2.cvtColor((np.clip(rgb, 0, 1) * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
     return Path(root)
+
+
+def adam_losses(params, loss_fn, steps: int, lr: float = 1e-3) -> list[float]:
+    """The loss of each of ``steps`` Adam steps on ``loss_fn()`` (a fixed batch)."""
+    opt = torch.optim.Adam(params, lr=lr)
+    losses = []
+    for _ in range(steps):
+        loss = loss_fn()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return losses

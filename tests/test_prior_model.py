@@ -9,6 +9,7 @@ from cvd.models.base import depth_to_disparity, disparity_to_depth
 from cvd.models.pydnet import PyDNet
 from cvd.models.weights import load_into, read_weights, save_weights
 from cvd.train_prior import SyntheticViews, supervised_loss
+from tests.helpers import adam_losses
 
 
 def test_parameter_count_and_multiscale_outputs():
@@ -78,14 +79,7 @@ def test_one_training_step_on_synthetic_views_lowers_the_loss():
     torch.manual_seed(0)
     images, depths = SyntheticViews(seed=1, width=128, height=64, views_per_scene=4, pool=1).batch(2)
     net = PyDNet()
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(8):
-        loss = supervised_loss(net(images), depths)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = adam_losses(net.parameters(), lambda: supervised_loss(net(images), depths), 8)
     assert losses[-1] < 0.8 * losses[0]
 
 

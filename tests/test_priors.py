@@ -14,6 +14,7 @@ from cvd.models.onnx_export import export_onnx, onnx_max_difference
 from cvd.models.weights import DEFAULT_WEIGHTS, load_into, save_weights
 from cvd.prior import load_prior
 from cvd.train_prior import SyntheticViews, supervised_loss
+from tests.helpers import adam_losses
 
 
 @pytest.mark.parametrize("name, low, high", [("fastmde", 0.9 * 4.1e6, 1.1 * 4.1e6), ("lapdepth-lite", 1e6, 6e6)])
@@ -54,14 +55,7 @@ def test_supervised_steps_lower_the_loss(name):
     torch.manual_seed(0)
     images, depths = SyntheticViews(seed=3, width=128, height=64, views_per_scene=4, pool=1).batch(2)
     net = build_prior(name)
-    opt = torch.optim.Adam(net.parameters(), 1e-3)
-    losses = []
-    for _ in range(6):
-        loss = supervised_loss(net(images), depths)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = adam_losses(net.parameters(), lambda: supervised_loss(net(images), depths), 6)
     assert losses[-1] < 0.9 * losses[0]
 
 

@@ -7,7 +7,7 @@ from cvd.losses import stereo_losses, warp_horizontal
 from cvd.models.pydnet import PyDNet
 from cvd.train_prior import (InProcess, Prefetch, RgbdViews, StereoPairs, SyntheticViews, TrainPriorConfig, batch_loss,
                              train_prior)
-from tests.helpers import render_stereo_drive
+from tests.helpers import adam_losses, render_stereo_drive
 
 
 def _texture(H: int, W: int, seed: int = 0) -> torch.Tensor:
@@ -37,14 +37,7 @@ def test_stereo_losses_vanish_for_the_true_disparity_and_not_otherwise():
 def _steps_lower_loss(data: str, batch, steps: int = 8) -> tuple[float, float]:
     torch.manual_seed(0)
     model = PyDNet().to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(steps):
-        loss = batch_loss(data, model, batch, "cpu")
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = adam_losses(model.parameters(), lambda: batch_loss(data, model, batch, "cpu"), steps)
     return losses[0], losses[-1]
 
 

@@ -13,7 +13,7 @@ from cvd.models.base import depth_to_disparity
 from cvd.models.posenet import PoseNet
 from cvd.models.pydnet import PyDNet
 from cvd.train_prior import TrainPriorConfig, VideoTriplets, batch_loss, train_prior
-from tests.helpers import write_video
+from tests.helpers import adam_losses, write_video
 
 
 def _triplet(clip, t):
@@ -63,15 +63,12 @@ def test_video_steps_lower_the_loss(room_clip, poses_from):
     batch = VideoTriplets(room_clip.root, 0, 128, 64, poses_from=poses_from).batch(2, augment=False)
     model, pose_net = PyDNet(), PoseNet() if poses_from == "network" else None
     params = list(model.parameters()) + (list(pose_net.parameters()) if pose_net else [])
-    opt = torch.optim.Adam(params, lr=1e-3)
-    losses = []
-    for _ in range(8):
+
+    def loss():
         torch.manual_seed(1)  # the same auto-mask noise each step
-        loss = batch_loss("video", model, batch, "cpu", pose_net)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+        return batch_loss("video", model, batch, "cpu", pose_net)
+
+    losses = adam_losses(params, loss, 8)
     assert losses[-1] < 0.95 * losses[0]
 
 

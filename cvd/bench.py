@@ -3,7 +3,9 @@
 Each clip of a suite is rendered with ``cvd synth`` (fixed seeds) and processed by every
 method: the prior alone (the prior stage's per-frame depth, scaled to the SfM units) and
 ``cvd process --preset P`` for each preset, in a subprocess so that peak memory is that run's
-own. Later presets start from the first run's preprocessing folders; a stage whose key still
+own. Other priors (``--prior NAME=WEIGHTS``) add, per clip, their prior-only row
+``prior[NAME]`` and a ``default[NAME]`` run, and a table of the priors: parameters, inference
+speed and memory (measured in a fresh process), mean AbsRel alone and after fine-tuning. Later presets start from the first run's preprocessing folders; a stage whose key still
 matches is reused and its time is taken from the run that computed it. Everything is written to
 ``OUT`` and reused by a rerun, so an interrupted benchmark continues where it stopped.
 Outputs: ``OUT/results.json``, ``OUT/results.md`` and plots ``OUT/*.png``.
@@ -25,10 +27,13 @@ import numpy as np
 from .cache import STAGES
 from .errors import CvdError
 from .metrics import evaluate
+from .models import PRIORS
 from .result import ResultFolder, read_json, write_json_atomic
 
 PREPROCESSING = ("frames", "sfm", "pairs", "flow")
 PARAMETERS = 1_971_624  # PyD-Net; model + gradients + Adam moments are 4 copies of float32
+DEFAULT_PRIOR = "pydnet"
+PRIOR_PRESET = "default"  # the preset that other priors are compared under
 
 
 @dataclass
@@ -64,8 +69,8 @@ class BenchSuite:
 
 
 SUITES = {
-    # 16 frames at 320x180, depth at 256x144: the paper preset's 20 epochs stay short
-    "quick": BenchSuite(16, (320, 180), _clips(900), settings=["frames.depth_long_side=256"]),
+    # 12 frames at 320x180, depth at 192x108: the paper preset's 20 epochs stay short
+    "quick": BenchSuite(12, (320, 180), _clips(900), settings=["frames.depth_long_side=192"]),
     "full": BenchSuite(60, (640, 360), _clips(600)),
 }
 
@@ -109,9 +114,39 @@ def _stage_key(run: Path, stage: str) -> str | None:
     return read_json(path, "stage record").get("key") if path.is_file() else None
 
 
-def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None, threads: int) -> dict:
-    """One preset on one clip (reusing a complete earlier run); its row."""
-    out = clip_dir / preset
+@dataclass
+class BenchPrior:
+    """A prior compared with the default one: its name and weights (None: the shipped default)."""
+
+    name: str
+    weights: Path | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> "BenchPrior":
+        """``NAME`` or ``NAME=WEIGHTS``, checked."""
+        name, _, weights = text.partition("=")
+        if name not in PRIORS:
+            raise CvdError(f"unknown prior {name!r} in --prior {text}", hint=f"use one of {', '.join(PRIORS)}")
+        if weights and not Path(weights).is_file():
+            raise CvdError(f"no weights file {weights}", hint="give --prior NAME=PATH to a file from cvd train-prior")
+        if not weights and name != DEFAULT_PRIOR:
+            raise CvdError(f"the {name} prior has no shipped weights",
+                           hint=f"train them with cvd train-prior --prior {name} and give --prior {name}=PATH")
+        return cls(name, Path(weights) if weights else None)
+
+    def process_args(self) -> list[str]:
+        return ["--prior", self.name] + (["--weights", str(self.weights)] if self.weights else [])
+
+
+def _method(preset: str, prior: BenchPrior | None) -> str:
+    return preset if prior is None else f"{preset}[{prior.name}]"
+
+
+def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None, threads: int,
+             prior: BenchPrior | None = None) -> dict:
+    """One preset (with another prior, if given) on one clip, reusing a complete earlier run; its row."""
+    method = _method(preset, prior)
+    out = clip_dir / method.replace("[", "-").rstrip("]")
     if not ResultFolder(out).is_complete():
         if first is not None:
             if out.exists():
@@ -120,13 +155,13 @@ def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None,
                 shutil.copytree(first / "work" / stage, out / "work" / stage)
         cmd = [sys.executable, "-m", "cvd", "process", str(clip_dir / "gt" / "frames"), "--out", str(out),
                "--preset", preset, "--quiet", "--resume" if first is not None else "--overwrite",
-               "--threads", str(threads)]
+               "--threads", str(threads), *(prior.process_args() if prior else [])]
         for text in suite.settings:
             cmd += ["--set", text]
         code, err = _run(cmd)
         if code:
             lines = [ln for ln in err.splitlines() if ln.startswith("cvd: error:")] or err.strip().splitlines()[-1:]
-            return {"method": preset, "exit": code, "error": lines[0] if lines else "?"}
+            return {"method": method, "exit": code, "error": lines[0] if lines else "?"}
     report = json.loads((out / "report.json").read_text())
     seconds, peak = dict(report["seconds"]), max(report["peak_rss_mb"].values())
     if first is not None:
@@ -136,54 +171,131 @@ def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None,
                 seconds[stage] = base["seconds"][stage]
                 peak = max(peak, base["peak_rss_mb"][stage])
     ft = report["stages"]["finetune"]
-    return {"method": preset, "exit": 0, **scores(out, clip_dir / "gt"), "seconds": seconds,
+    return {"method": method, "exit": 0, **scores(out, clip_dir / "gt"), "seconds": seconds,
             "end_to_end_s": round(sum(seconds.values()), 1), "peak_rss_mb": peak,
             "working_size": ft["working_size"], "pairs": ft["pairs"]}
 
 
-def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = True) -> dict:
-    """Run (or continue) a suite into ``out``; returns the results."""
+def _prior_row(clip: str, run: Path, clip_dir: Path, prior: BenchPrior | None) -> dict:
+    """The prior-only row of a run's prior stage."""
+    method = _method("prior", prior)
+    return {"clip": clip, "method": method, "exit": 0,
+            **scores(prior_folder(run, clip_dir / method.replace("[", "-").rstrip("]")), clip_dir / "gt"),
+            "seconds": {"prior": read_json(run / "report.json", "report")["seconds"]["prior"]}}
+
+
+def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = True,
+              priors: list[BenchPrior] = ()) -> dict:
+    """Run (or continue) a suite into ``out`` (with ``priors`` compared under the default
+    preset); returns the results."""
     if suite_name not in SUITES:
         raise CvdError(f"unknown suite {suite_name!r}", hint=f"use one of {', '.join(SUITES)}")
     suite = SUITES[suite_name]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "results.json"
-    done = {(r["clip"], r["method"]): r for r in (read_json(results_path, "bench results")["rows"]
-                                                  if results_path.is_file() else [])}
-    rows = []
+    previous = read_json(results_path, "bench results") if results_path.is_file() else {}
+    done = {(r["clip"], r["method"]): r for r in previous.get("rows", [])}
+    speeds = {p["name"]: p for p in previous.get("priors", []) if "fps_384x224" in p}
+    rows: list[dict] = []
     t0 = time.perf_counter()
+
+    def record(row: dict) -> None:
+        rows.append(row)
+        if progress:
+            print(format_row(row), flush=True)
+        write_json_atomic(results_path, _results(suite_name, suite, rows, list(speeds.values()), time.perf_counter() - t0))
+
     for clip in suite.clips:
         clip_dir = out / clip.name
         _render(clip, suite, clip_dir / "gt")
         first = None
-        for preset in suite.presets:
-            row = done.get((clip.name, preset))
+        runs = [(preset, None) for preset in suite.presets] + [(PRIOR_PRESET, p) for p in priors]
+        for preset, prior in runs:
+            row = done.get((clip.name, _method(preset, prior)))
             if row is None or row["exit"]:
-                row = {"clip": clip.name, **_process(clip_dir, preset, suite, first, threads)}
-            if first is None and row["exit"] == 0:
-                first = clip_dir / preset
-                prior = done.get((clip.name, "prior")) or {
-                    "clip": clip.name, "method": "prior", "exit": 0,
-                    **scores(prior_folder(first, clip_dir / "prior"), clip_dir / "gt"),
-                    "seconds": {"prior": row["seconds"]["prior"]}}
-                rows.append(prior)
-            rows.append(row)
-            if progress:
-                print(format_row(row), flush=True)
-            write_json_atomic(results_path, _results(suite_name, suite, rows, time.perf_counter() - t0))
-    results = _results(suite_name, suite, rows, time.perf_counter() - t0)
+                row = {"clip": clip.name, **_process(clip_dir, preset, suite, first, threads, prior)}
+            run = clip_dir / _method(preset, prior).replace("[", "-").rstrip("]")
+            if row["exit"] == 0 and (first is None or prior is not None):
+                method = _method("prior", prior)
+                rows.append(done.get((clip.name, method)) or _prior_row(clip.name, run, clip_dir, prior))
+            first = first or (run if row["exit"] == 0 else None)
+            record(row)
+    for prior in [BenchPrior(DEFAULT_PRIOR)] + list(priors):
+        if prior.name not in speeds:
+            speeds[prior.name] = prior_speed_in_subprocess(prior)
+    results = _results(suite_name, suite, rows, list(speeds.values()), time.perf_counter() - t0)
     write_json_atomic(results_path, results)
     (out / "results.md").write_text(markdown(results))
     plot(results, out)
     return results
 
 
-def _results(name: str, suite: BenchSuite, rows: list[dict], seconds: float) -> dict:
+def _results(name: str, suite: BenchSuite, rows: list[dict], speeds: list[dict], seconds: float) -> dict:
     _add_ratios(rows)
     return {"suite": name, "machine": _machine(), "date": time.strftime("%Y-%m-%d"),
             "suite_config": asdict(suite), "seconds": round(seconds, 1),
-            "finetune_static_working_set_mb": round(4 * 4 * PARAMETERS / 2**20, 1), "rows": rows}
+            "finetune_static_working_set_mb": round(4 * 4 * PARAMETERS / 2**20, 1), "rows": rows,
+            "priors": [_prior_summary(speed, rows) for speed in speeds]}
+
+
+def _prior_summary(speed: dict, rows: list[dict]) -> dict:
+    """A prior's speed and memory with its mean figures over the clips, alone and fine-tuned
+    with :data:`PRIOR_PRESET`."""
+    name = speed["name"]
+    tag = "" if name == DEFAULT_PRIOR else f"[{name}]"
+    tuned = PRIOR_PRESET + tag
+    mean = lambda method, key: _mean([r[key] for r in rows if r["method"] == method and not r["exit"]])
+    return {**speed, "preset": PRIOR_PRESET, "prior_abs_rel": mean("prior" + tag, "abs_rel"),
+            "finetuned_abs_rel": mean(tuned, "abs_rel"), "finetuned_consistency": mean(tuned, "consistency"),
+            "clips": sum(r["method"] == tuned and not r["exit"] for r in rows)}
+
+
+def _mean(values: list[float]) -> float | None:
+    return round(float(np.mean(values)), 4) if values else None
+
+
+def prior_speed(name: str, weights: Path | None, untrained: bool = False, batch: int = 2, runs: int = 20) -> dict:
+    """Parameters, frames/s at 384x224 (batches of ``batch``) and the rise of peak resident
+    memory over the interpreter before the model was built (model + one batch). ``untrained``:
+    random weights (speed does not depend on them)."""
+    import torch
+
+    from .models import build_prior
+    from .prior import load_prior, predict_depth
+
+    Path("/proc/self/clear_refs").write_text("5")  # Linux: the peak so far (imports) is forgotten
+    idle = _proc_status_mb("VmRSS")
+    if untrained:
+        model = build_prior(name).to(memory_format=torch.channels_last).eval()
+    else:
+        model, _ = load_prior(weights, name=name)
+    x = [np.random.default_rng(k).integers(0, 255, (224, 384, 3), dtype=np.uint8) for k in range(batch)]
+    predict_depth(model, x, batch)
+    t0 = time.perf_counter()
+    for _ in range(runs):
+        predict_depth(model, x, batch)
+    fps = batch * runs / (time.perf_counter() - t0)
+    return {"name": name, "weights": "untrained" if untrained else str(weights) if weights else "shipped", "batch": batch,
+            "parameters": sum(p.numel() for p in model.parameters()), "fps_384x224": round(fps, 1),
+            "inference_increase_mb": round(_proc_status_mb("VmHWM") - idle, 1)}
+
+
+def _proc_status_mb(field: str) -> float:
+    """A memory figure of this process from /proc/self/status (VmRSS: now, VmHWM: peak), in MB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise CvdError(f"/proc/self/status has no {field}")
+
+
+def prior_speed_in_subprocess(prior: BenchPrior, untrained: bool = False) -> dict:
+    """:func:`prior_speed` in a fresh interpreter, so that the memory figure is the prior's own."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:  # the worker exits cleanly
+        return pool.submit(prior_speed, prior.name, prior.weights, untrained).result()
 
 
 def _add_ratios(rows: list[dict]) -> None:
@@ -192,8 +304,10 @@ def _add_ratios(rows: list[dict]) -> None:
     for r in rows:
         if r["exit"]:
             continue
-        prior, paper = by.get((r["clip"], "prior")), by.get((r["clip"], "paper"))
-        if prior and r["method"] != "prior":
+        own = r["method"].partition("[")[2].rstrip("]")  # default[NAME] against prior[NAME]
+        prior = by.get((r["clip"], f"prior[{own}]" if own else "prior"))
+        paper = by.get((r["clip"], "paper"))
+        if prior and not r["method"].startswith("prior"):
             r["abs_rel_vs_prior"] = round(r["abs_rel"] / prior["abs_rel"], 3)
             r["consistency_vs_prior"] = round(r["consistency"] / prior["consistency"], 3)
         if paper and not paper["exit"] and "end_to_end_s" in r:
@@ -238,7 +352,17 @@ def markdown(results: dict) -> str:
             lines.append(f"| {r['clip']} | {r['method']} | "
                          + " | ".join(f"{r['seconds'].get(s, 0):.1f}" for s in STAGES) + " |")
     lines += ["", f"Fine-tuning working set without activations (model, gradients, Adam moments): "
-              f"{results['finetune_static_working_set_mb']} MB."]
+              f"{results['finetune_static_working_set_mb']} MB (PyD-Net)."]
+    if results.get("priors"):
+        preset = results["priors"][0]["preset"]
+        lines += ["", "Priors (speed at 384x224 in batches of 2, memory: rise of peak resident memory for the model and "
+                  "one batch; AbsRel and consistency: means over the clips):", "",
+                  f"| prior | weights | parameters | frames/s | memory MB | prior AbsRel | {preset} AbsRel "
+                  f"| {preset} consistency | clips |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for p in results["priors"]:
+            lines.append(f"| {p['name']} | {p['weights']} | {p['parameters'] / 1e6:.2f} M | {p['fps_384x224']:.1f} "
+                         f"| {p['inference_increase_mb']:.0f} | {fmt(p['prior_abs_rel'], '.4f')} "
+                         f"| {fmt(p['finetuned_abs_rel'], '.4f')} | {fmt(p['finetuned_consistency'], '.4f')} | {p['clips']} |")
     return "\n".join(lines) + "\n"
 
 

@@ -222,9 +222,10 @@ def _cmd_export_model(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from .bench import run_bench
+    from .bench import BenchPrior, run_bench
 
-    results = run_bench(args.suite, args.out, threads=args.threads, progress=not args.quiet)
+    results = run_bench(args.suite, args.out, threads=args.threads, progress=not args.quiet,
+                        priors=[BenchPrior.parse(text) for text in args.prior])
     print(f"cvd bench: {len(results['rows'])} rows in {results['seconds']:.0f} s; "
           f"{args.out / 'results.md'}, results.json and plots in {args.out}")
     return 0
@@ -452,10 +453,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "default, fast and paper presets on each. Writes OUT/results.json, results.md "
                                    "and plots; a rerun continues an interrupted benchmark.")
     p.add_argument("--suite", choices=["quick", "full"], default="quick",
-                   help="quick: 16 frames at 320x180, depth at 256x144 (10-20 minutes on 2 cores); full: 60 frames at 640x360 "
-                        "(hours, mostly the paper preset) (default: quick)")
+                   help="quick: 12 frames at 320x180, depth at 192x108 (under 10 minutes on 2 cores); full: 60 frames at "
+                        "640x360 (about 2 hours, mostly the paper preset) (default: quick)")
     p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder (default: runs/bench)")
     p.add_argument("--threads", type=int, default=0, help="threads per run, 0 = all cores (default: 0)")
+    p.add_argument("--prior", action="append", default=[], metavar="NAME[=WEIGHTS]",
+                   help="also run the default preset with this prior (e.g. fastmde=runs/fastmde/weights.safetensors; "
+                        "repeatable) and add a table of the priors: parameters, speed, memory, AbsRel alone and "
+                        "fine-tuned. PyD-Net with the shipped weights is always in it")
     p.add_argument("--quiet", action="store_true", help="no per-run lines")
     p.set_defaults(func=_cmd_bench)
 

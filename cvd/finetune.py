@@ -57,7 +57,8 @@ class FinetuneConfig:
     the paper); min_valid_fraction: pairs with less valid flow are dropped;
     warm_start_steps: steps fitting the triangulated depth before the epochs
     (0: start from the prior); warm_start_batch: frames per warm-start step;
-    warm_start_lr: Adam learning rate of the warm start (``lr`` is the epochs');
+    warm_start_lr: peak Adam learning rate of the warm start (``lr`` is the epochs'), reached
+    after a linear warm-up over the first tenth of the steps and decayed by a cosine to 5 %;
     min_parallax_deg / min_views / max_spread / triangulation_max_gap: which
     triangulated pixels are trusted (parallax per pair, estimates per pixel,
     spread of their depths around the median, largest pair gap used); prior_weight: warm-start weight of prior pixels;
@@ -78,7 +79,7 @@ class FinetuneConfig:
     min_valid_fraction: float = 0.1
     warm_start_steps: int = 300
     warm_start_batch: int = 4
-    warm_start_lr: float = 1e-4
+    warm_start_lr: float = 3e-3
     min_parallax_deg: float = 0.3
     triangulation_max_gap: int = 8
     min_views: int = 2
@@ -309,6 +310,16 @@ def _save_checkpoint(path: Path, key: str, model, opt, phase: str, done: int, hi
     os.replace(tmp, path)
 
 
+def warm_start_lr(step: int, steps: int, peak: float) -> float:
+    """Learning rate of warm-start step ``step`` of ``steps``: linear warm-up over the first
+    tenth, then a cosine decay from ``peak`` to 5 % of it."""
+    warmup = max(1, steps // 10)
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    t = (step - warmup) / max(1, steps - warmup)
+    return peak * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t)))
+
+
 def _step(loss: torch.Tensor, opt, params, cfg: FinetuneConfig, where: str) -> None:
     """One optimiser step, refusing a non-finite loss."""
     if not torch.isfinite(loss):
@@ -373,14 +384,15 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         for group in opt.param_groups:
             group["lr"] = value
 
-    if phase == "warm_start" and cfg.warm_start_steps > 0:
-        set_lr(cfg.warm_start_lr)
+    steps = cfg.warm_start_steps
+    if phase == "warm_start" and steps > 0:
         target, trusted = triangulated_targets(clip, cfg)
         weight = torch.where(trusted, 1.0, cfg.prior_weight)
         log_target = torch.log(target.clamp_min(1e-3))
         N = len(clip.images)
-        bar = tqdm(total=cfg.warm_start_steps, initial=done, desc="warm start", unit="step", disable=not progress)
-        while done < cfg.warm_start_steps:
+        bar = tqdm(total=steps, initial=done, desc="warm start", unit="step", disable=not progress)
+        while done < steps:
+            set_lr(warm_start_lr(done, steps, cfg.warm_start_lr))
             frames = rng.choice(N, size=min(cfg.warm_start_batch, N), replace=False)
             idx = torch.from_numpy(frames).to(device)
             depth = _depth(model, clip.images[idx], scale)
@@ -389,7 +401,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             done += 1
             bar.set_postfix(loss=f"{loss.item():.4f}")
             bar.update(1)
-            if done % 100 == 0 or done == cfg.warm_start_steps:
+            if done % 100 == 0 or done == steps:
                 _save_checkpoint(ckpt_path, key, model, opt, "warm_start", done, history)
         bar.close()
         history.append({"phase": "warm_start", "losses": _evaluate(model, clip, scale, cfg),

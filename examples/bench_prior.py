@@ -9,18 +9,17 @@ sequence, next to a constant-depth baseline under the same alignment, on 60-fram
 of each scene kind (seeds never used in training: training draws seeds >= 10 000 000).
 KITTI: on how many frames the mean predicted disparity of the bottom fifth exceeds the top fifth's.
 Writes a contact sheet (frame | depth, each row normalised on its own) to OUT/kitti_contact_sheet.jpg.
-Speed: frames/s of batched inference at 384x224 (the prior stage's batch size), and how much loading the model and running a
-batch raise the peak resident memory above the idle interpreter (after imports).
+Speed: ``cvd.bench.prior_speed`` in a fresh process: frames/s of batched inference at 384x224 (the prior stage's
+batch size), and how much loading the model and running a batch raise the peak resident memory above the idle
+interpreter (after imports).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -29,9 +28,10 @@ import torch
 
 from cvd.export import colorize
 from cvd.metrics import evaluate
-from cvd.models import PRIORS, build_prior
+from cvd.bench import BenchPrior, prior_speed_in_subprocess
+from cvd.models import PRIORS
 from cvd.models.weights import DEFAULT_WEIGHTS
-from cvd.prior import PriorConfig, load_prior, predict_depth
+from cvd.prior import load_prior, predict_depth
 from cvd.result import ResultFolder, read_image
 
 KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "kitti_frames"
@@ -84,16 +84,6 @@ def kitti_ordering(model, sheet: Path) -> dict | None:
     return {"bottom_nearer": int(wins), "frames": total, "contact_sheet": str(sheet)}
 
 
-def speed(model, batch: int = PriorConfig.batch_size, runs: int = 10) -> dict:
-    x = [np.random.default_rng(k).integers(0, 255, (224, 384, 3), dtype=np.uint8) for k in range(batch)]
-    predict_depth(model, x, batch)
-    t0 = time.perf_counter()
-    for _ in range(runs):
-        predict_depth(model, x, batch)
-    fps = batch * runs / (time.perf_counter() - t0)
-    return {"fps_384x224": fps, "batch": batch}
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--prior", default="pydnet", choices=list(PRIORS))
@@ -103,17 +93,14 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[41, 42, 43])
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    if args.speed_only and args.weights is None and args.prior != "pydnet":
-        model = build_prior(args.prior).to(memory_format=torch.channels_last).eval()
-    else:
-        model, _ = load_prior(args.weights, name=args.prior)
-    params = sum(p.numel() for p in model.parameters())
-    results = {"prior": args.prior, "parameters": params, "speed": speed(model), "idle_rss_mb": base}
-    results["inference_increase_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base
-    print(f"{args.prior}: {params / 1e6:.2f} M parameters; inference {results['speed']['fps_384x224']:.1f} frames/s at 384x224 (batch {results['speed']['batch']}); model + batch raise the "
-          f"peak resident memory by {results['inference_increase_mb']:.0f} MB over the idle interpreter ({base:.0f} MB)")
+    untrained = args.speed_only and args.weights is None and args.prior != "pydnet"
+    speed = prior_speed_in_subprocess(BenchPrior(args.prior, args.weights), untrained)
+    results = {"prior": args.prior, **speed}
+    print(f"{args.prior}: {speed['parameters'] / 1e6:.2f} M parameters; inference {speed['fps_384x224']:.1f} frames/s at "
+          f"384x224 (batch {speed['batch']}); model + batch raise the peak resident memory by "
+          f"{speed['inference_increase_mb']:.0f} MB over the idle interpreter")
     if not args.speed_only:
+        model, _ = load_prior(args.weights, name=args.prior)
         results["kitti"] = kitti_ordering(model, args.out / "kitti_contact_sheet.jpg")
         print(f"KITTI: bottom fifth nearer than top fifth on {results['kitti']}")
         results["accuracy"] = accuracy(args.prior, args.weights or DEFAULT_WEIGHTS, args.out, args.seeds)

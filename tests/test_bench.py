@@ -1,28 +1,60 @@
-"""``cvd bench`` on a one-clip suite: rows for the prior and a preset, ratios, table, plots, resume."""
+"""``cvd bench`` on a one-clip suite: rows for the prior and a preset, another prior, ratios,
+table, plots, resume."""
 
 import json
 
+import pytest
+
 from cvd import bench
-from cvd.bench import BenchClip, BenchSuite, run_bench
+from cvd.bench import BenchClip, BenchPrior, BenchSuite, run_bench
+from cvd.errors import CvdError
+from cvd.models import build_prior
+from cvd.models.weights import save_weights
 
 
 def test_bench_runs_scores_and_resumes(tmp_path, monkeypatch):
     suite = BenchSuite(10, (256, 144), [BenchClip("room", "room", 31)], presets=("fast",),
                        settings=["finetune.warm_start_steps=30", "frames.depth_long_side=256"])
     monkeypatch.setitem(bench.SUITES, "tiny", suite)
-    results = run_bench("tiny", tmp_path, threads=2, progress=False)
+    monkeypatch.setattr(bench, "PRIOR_PRESET", "fast")  # the other prior runs under the suite's one preset
+    weights = tmp_path / "lapdepth.safetensors"  # an untrained prior: fine-tuning still has to work from it
+    save_weights(build_prior("lapdepth-lite"), weights, {"architecture": "LapDepthLite"})
+    other = BenchPrior.parse(f"lapdepth-lite={weights}")
+    results = run_bench("tiny", tmp_path / "out", threads=2, progress=False, priors=[other])
+    tmp_path = tmp_path / "out"
     rows = {r["method"]: r for r in results["rows"]}
-    assert set(rows) == {"prior", "fast"} and rows["fast"]["exit"] == 0
+    assert set(rows) == {"prior", "fast", "prior[lapdepth-lite]", "fast[lapdepth-lite]"}
+    assert all(r["exit"] == 0 for r in rows.values())
+    lap, lap_prior = rows["fast[lapdepth-lite]"], rows["prior[lapdepth-lite]"]
+    assert lap["abs_rel_vs_prior"] == pytest.approx(lap["abs_rel"] / lap_prior["abs_rel"], rel=1e-2)
+    assert lap["abs_rel"] < lap_prior["abs_rel"]
+    priors = {p["name"]: p for p in results["priors"]}
+    assert set(priors) == {"pydnet", "lapdepth-lite"}
+    assert 1.8e6 < priors["pydnet"]["parameters"] < 2.2e6 and priors["lapdepth-lite"]["parameters"] > 3e6
+    for p in priors.values():
+        assert p["fps_384x224"] > 0 and 5 < p["inference_increase_mb"] < 1000 and p["clips"] == 1
+    assert priors["lapdepth-lite"]["finetuned_abs_rel"] == pytest.approx(lap["abs_rel"], abs=1e-4)
+    assert priors["pydnet"]["prior_abs_rel"] == pytest.approx(rows["prior"]["abs_rel"], abs=1e-4)
     fast, prior = rows["fast"], rows["prior"]
     assert fast["abs_rel"] < prior["abs_rel"] and fast["abs_rel_vs_prior"] < 1
     assert len(fast["abs_rel_by_frame"]) == 10 and fast["rotation_error_deg"] < 1.0
     assert fast["end_to_end_s"] > 0 and fast["peak_rss_mb"] > 100 and set(fast["seconds"]) >= {"sfm", "finetune"}
     table = (tmp_path / "results.md").read_text()
-    assert "| room | fast |" in table and "| room | prior |" in table
+    assert "| room | fast |" in table and "| room | prior |" in table and "| lapdepth-lite | " in table
     for name in ("error_per_frame.png", "time_per_stage.png", "accuracy_vs_time.png"):
         assert (tmp_path / name).stat().st_size > 1000
     # a rerun reuses every row instead of processing again
     stamp = (tmp_path / "room" / "fast" / "report.json").stat().st_mtime_ns
-    again = run_bench("tiny", tmp_path, threads=2, progress=False)
+    again = run_bench("tiny", tmp_path, threads=2, progress=False, priors=[other])
     assert (tmp_path / "room" / "fast" / "report.json").stat().st_mtime_ns == stamp
     assert json.dumps(again["rows"]) == json.dumps(results["rows"])
+
+
+def test_bench_prior_argument_is_checked(tmp_path):
+    assert BenchPrior.parse("pydnet") == BenchPrior("pydnet", None)
+    with pytest.raises(CvdError, match="unknown prior"):
+        BenchPrior.parse("midas")
+    with pytest.raises(CvdError, match="no weights file"):
+        BenchPrior.parse(f"fastmde={tmp_path / 'missing.safetensors'}")
+    with pytest.raises(CvdError, match="no shipped weights"):
+        BenchPrior.parse("fastmde")

@@ -142,11 +142,16 @@ def _method(preset: str, prior: BenchPrior | None) -> str:
     return preset if prior is None else f"{preset}[{prior.name}]"
 
 
+def _folder(clip_dir: Path, method: str) -> Path:
+    """Where a method's run on a clip lives: ``default[fastmde]`` in ``default-fastmde``."""
+    return clip_dir / method.replace("[", "-").rstrip("]")
+
+
 def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None, threads: int,
              prior: BenchPrior | None = None) -> dict:
     """One preset (with another prior, if given) on one clip, reusing a complete earlier run; its row."""
     method = _method(preset, prior)
-    out = clip_dir / method.replace("[", "-").rstrip("]")
+    out = _folder(clip_dir, method)
     if not ResultFolder(out).is_complete():
         if first is not None:
             if out.exists():
@@ -171,7 +176,8 @@ def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None,
                 seconds[stage] = base["seconds"][stage]
                 peak = max(peak, base["peak_rss_mb"][stage])
     ft = report["stages"]["finetune"]
-    return {"method": method, "exit": 0, **scores(out, clip_dir / "gt"), "seconds": seconds,
+    return {"method": method, "exit": 0, **({"weights": str(prior.weights)} if prior else {}),
+            **scores(out, clip_dir / "gt"), "seconds": seconds,
             "end_to_end_s": round(sum(seconds.values()), 1), "peak_rss_mb": peak,
             "working_size": ft["working_size"], "pairs": ft["pairs"]}
 
@@ -180,7 +186,7 @@ def _prior_row(clip: str, run: Path, clip_dir: Path, prior: BenchPrior | None) -
     """The prior-only row of a run's prior stage."""
     method = _method("prior", prior)
     return {"clip": clip, "method": method, "exit": 0,
-            **scores(prior_folder(run, clip_dir / method.replace("[", "-").rstrip("]")), clip_dir / "gt"),
+            **scores(prior_folder(run, _folder(clip_dir, method)), clip_dir / "gt"),
             "seconds": {"prior": read_json(run / "report.json", "report")["seconds"]["prior"]}}
 
 
@@ -198,7 +204,7 @@ def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = Tru
     done = {(r["clip"], r["method"]): r for r in previous.get("rows", [])}
     speeds = {p["name"]: p for p in previous.get("priors", []) if "fps_384x224" in p}
     rows: list[dict] = []
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - previous.get("seconds", 0.0)  # a continued run adds to the earlier time
 
     def record(row: dict) -> None:
         rows.append(row)
@@ -212,13 +218,17 @@ def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = Tru
         first = None
         runs = [(preset, None) for preset in suite.presets] + [(PRIOR_PRESET, p) for p in priors]
         for preset, prior in runs:
-            row = done.get((clip.name, _method(preset, prior)))
+            method = _method(preset, prior)
+            row = done.get((clip.name, method))
+            if prior and row and row.get("weights") != str(prior.weights):
+                raise CvdError(f"{out} holds {method} runs with the weights {row.get('weights')}, not {prior.weights}",
+                               hint="give another --out for other weights")
             if row is None or row["exit"]:
                 row = {"clip": clip.name, **_process(clip_dir, preset, suite, first, threads, prior)}
-            run = clip_dir / _method(preset, prior).replace("[", "-").rstrip("]")
+            run = _folder(clip_dir, method)
             if row["exit"] == 0 and (first is None or prior is not None):
-                method = _method("prior", prior)
-                rows.append(done.get((clip.name, method)) or _prior_row(clip.name, run, clip_dir, prior))
+                alone = _method("prior", prior)
+                rows.append(done.get((clip.name, alone)) or _prior_row(clip.name, run, clip_dir, prior))
             first = first or (run if row["exit"] == 0 else None)
             record(row)
     for prior in [BenchPrior(DEFAULT_PRIOR)] + list(priors):

@@ -48,6 +48,8 @@ def test_bench_runs_scores_and_resumes(tmp_path, monkeypatch):
     again = run_bench("tiny", tmp_path, threads=2, progress=False, priors=[other])
     assert (tmp_path / "room" / "fast" / "report.json").stat().st_mtime_ns == stamp
     assert json.dumps(again["rows"]) == json.dumps(results["rows"])
+    with pytest.raises(CvdError, match="with the weights"):  # other weights under the same name are not mixed in
+        run_bench("tiny", tmp_path, threads=2, progress=False, priors=[BenchPrior("lapdepth-lite", weights.parent / "new")])
 
 
 def test_bench_prior_argument_is_checked(tmp_path):

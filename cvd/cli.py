@@ -297,7 +297,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4, help="peak Adam learning rate (default: 3e-4)")
     p.add_argument("--size", type=_size, default=(320, 192), metavar="WxH",
                    help="training resolution, multiples of 64 (default: 320x192)")
-    p.add_argument("--val-every", type=int, default=250, help="validate every N steps (default: 250)")
+    p.add_argument("--val-every", type=int, default=250,
+                   help="validate every N steps (default: 250); with --data synthetic on held-out views and on 3 "
+                        "held-out rendered sequences (one scale per sequence, as the benchmark scores the prior), "
+                        "keeping the weights with the lowest sequence AbsRel in OUT/best.safetensors")
     p.add_argument("--seed", type=int, default=0, help="seed of the data stream and initialisation (default: 0)")
     p.add_argument("--weights", type=Path, default=None, metavar="PATH", help="start from these weights")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")

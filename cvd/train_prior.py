@@ -36,6 +36,7 @@ from .losses import (STEREO_MAX_DISPARITY, downsample_depth, gradient_matching_l
 from .models import build_prior
 from .models.base import DepthNet, disparity_to_depth
 from .models.posenet import PoseNet
+from .metrics import depth_metrics
 from .models.weights import load_into, save_weights
 from .result import ResultFolder, read_image
 from .synth.camera import intrinsics_from_fov, rotation
@@ -46,6 +47,7 @@ from .synth.scenes import SCENES, build_scene
 # training draws from [TRAIN_SEED_BASE, +1e8); validation uses VAL_SEED_BASE + k.
 TRAIN_SEED_BASE = 10_000_000
 VAL_SEED_BASE = 5_000_000
+VAL_SEQUENCE_SEED, VAL_SEQUENCE_FRAMES = 1000, 10  # held-out sequences: VAL_SEED_BASE + 1000 + k
 SCENE_WEIGHTS = (0.4, 0.3, 0.3)
 DATA_MODES = ("synthetic", "rgbd", "stereo", "video")
 POSE_SOURCES = ("network", "sfm")
@@ -485,24 +487,60 @@ def validate_self_supervised(data: str, model: DepthNet, batch: tuple[torch.Tens
     return {f"{data}_loss": float(np.mean(losses))}
 
 
+def render_sequences(width: int, height: int, frames: int = VAL_SEQUENCE_FRAMES) -> tuple[torch.Tensor, ...]:
+    """Held-out clips as the benchmark renders them, one per scene kind, along each scene's
+    path: (M, 3, H, W) images, (M, H, W) depths and (M,) clip index."""
+    images, depths, clip = [], [], []
+    for k, kind in enumerate(SCENES):
+        scene = build_scene(kind, VAL_SEED_BASE + VAL_SEQUENCE_SEED + k, texture_size=256)
+        renderer = Renderer(scene, threads=1)
+        K = intrinsics_from_fov(width, height, 62.0)
+        for t in np.linspace(0, 1, frames):
+            v = renderer.render(K, scene.path.cam_from_world(t), width, height, t)
+            images.append(v.rgb.astype(np.float32))
+            depths.append(v.depth.astype(np.float32))
+            clip.append(k)
+    x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous()
+    return x, torch.from_numpy(np.stack(depths)), torch.tensor(clip)
+
+
+def _predict(model: DepthNet, images: torch.Tensor, device) -> torch.Tensor:
+    """(N, H, W) depth of (N, 3, H, W) images, 8 at a time."""
+    return torch.cat([model.predict_depth(images[k:k + 8].to(device)).cpu() for k in range(0, len(images), 8)])
+
+
 @torch.no_grad()
-def validate(model: DepthNet, images: torch.Tensor, depths: torch.Tensor, device) -> dict:
-    """AbsRel and delta1 on held-out views, each image aligned by its median ratio,
-    plus the constant-depth baseline under the same alignment."""
+def validate(model: DepthNet, val: tuple[torch.Tensor, ...], device) -> dict:
+    """AbsRel and delta1 on held-out views, each image aligned by its median ratio, plus the
+    constant-depth baseline under the same alignment. With held-out sequences in ``val``
+    (images, depths, clip index) also their AbsRel and delta1 with one scale per sequence,
+    as the benchmark scores the prior (mean over the sequences)."""
     model.eval()
+    images, depths = val[:2]
     errs, d1s, base = [], [], []
-    for k in range(0, len(images), 8):
-        pred = model.predict_depth(images[k:k + 8].to(device)).cpu()
-        for p, g in zip(pred, depths[k:k + 8]):
-            m = g > 0
-            p, g = p[m], g[m]
-            p = p * (g / p).median()
-            errs.append(((p - g).abs() / g).mean().item())
-            d1s.append((torch.maximum(p / g, g / p) < 1.25).float().mean().item())
-            c = g.median()
-            base.append(((c - g).abs() / g).mean().item())
+    for p, g in zip(_predict(model, images, device), depths):
+        m = g > 0
+        p, g = p[m], g[m]
+        p = p * (g / p).median()
+        errs.append(((p - g).abs() / g).mean().item())
+        d1s.append((torch.maximum(p / g, g / p) < 1.25).float().mean().item())
+        c = g.median()
+        base.append(((c - g).abs() / g).mean().item())
+    numbers = {"abs_rel": float(np.mean(errs)), "delta1": float(np.mean(d1s)), "constant_abs_rel": float(np.mean(base))}
+    if len(val) == 5:
+        seq_images, seq_depths, clip = val[2:]
+        pred = _predict(model, seq_images, device).numpy()
+        scores = []
+        for k in clip.unique().tolist():
+            gts = list(seq_depths[clip == k].numpy())
+            scores.append((depth_metrics(list(pred[clip.numpy() == k]), gts)["sequence"],
+                           depth_metrics([np.ones_like(g) for g in gts], gts)["sequence"]))
+        numbers.update({"sequence_abs_rel": float(np.mean([s["abs_rel"] for s, _ in scores])),
+                        "sequence_delta1": float(np.mean([s["delta1"] for s, _ in scores])),
+                        "sequence_constant_abs_rel": float(np.mean([c["abs_rel"] for _, c in scores])),
+                        "sequence_abs_rel_by_kind": {kind: s["abs_rel"] for kind, (s, _) in zip(SCENES, scores)}})
     model.train()
-    return {"abs_rel": float(np.mean(errs)), "delta1": float(np.mean(d1s)), "constant_abs_rel": float(np.mean(base))}
+    return numbers
 
 
 def _data_source(cfg: TrainPriorConfig, split: str, seed: int):
@@ -523,7 +561,7 @@ def _validation_set(cfg: TrainPriorConfig) -> tuple[torch.Tensor, ...]:
         return tuple(torch.from_numpy(z[k]) for k in names)
     if cfg.data == "synthetic":
         stream = SyntheticViews(seed=12345, width=cfg.width, height=cfg.height, views_per_scene=4, seed_base=VAL_SEED_BASE)
-        batch = stream.batch(cfg.val_views)
+        batch = stream.batch(cfg.val_views) + render_sequences(cfg.width, cfg.height)
     else:
         source = _data_source(cfg, "val", 0)
         batch = source.batch(min(cfg.val_views, len(source.items)), augment=False)
@@ -541,7 +579,11 @@ def format_validation(val: dict) -> str:
     for key in ("stereo_loss", "video_loss"):
         if key in val:
             return f"val {key} {val[key]:.4f}"
-    return f"val abs_rel {val['abs_rel']:.4f} delta1 {val['delta1']:.3f} (constant depth {val['constant_abs_rel']:.4f})"
+    text = f"val abs_rel {val['abs_rel']:.4f} delta1 {val['delta1']:.3f} (constant depth {val['constant_abs_rel']:.4f})"
+    if "sequence_abs_rel" in val:
+        text += (f"; sequences abs_rel {val['sequence_abs_rel']:.4f} delta1 {val['sequence_delta1']:.3f} "
+                 f"(constant depth {val['sequence_constant_abs_rel']:.4f})")
+    return text
 
 
 def _lr_factor(step: int, total: int) -> float:
@@ -558,18 +600,32 @@ def _save_checkpoint(path: Path, nets: dict, opt, step: int, data_state: dict, h
     os.replace(tmp, path)
 
 
+def _weights_metadata(cfg: TrainPriorConfig, model: DepthNet, step: int, validation: dict, history: list) -> dict:
+    return {"architecture": type(model).__name__, "prior": cfg.prior, "parameters": sum(p.numel() for p in model.parameters()),
+            "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""),
+            "steps": step, "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
+            **({"poses_from": cfg.poses_from} if cfg.data == "video" else {}),
+            "validation": validation, "history": history, "date": time.strftime("%Y-%m-%d")}
+
+
 def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, history: list, check,
                  log, bar, ckpt_path: Path, device) -> None:
-    """Optimiser steps ``start .. cfg.steps``: validate every ``val_every``, checkpoint every ``checkpoint_every``."""
+    """Optimiser steps ``start .. cfg.steps``: validate every ``val_every``, checkpoint every
+    ``checkpoint_every``; the weights with the lowest held-out sequence AbsRel so far go to
+    ``OUT/best.safetensors`` (synthetic data)."""
     t0 = time.time()
     running = None
 
     def record(step: int, loss: float | None) -> None:
         numbers = check()
+        best = min((h["sequence_abs_rel"] for h in history if "sequence_abs_rel" in h), default=float("inf"))
         history.append({"step": step, "loss": loss, "seconds": round(time.time() - t0, 1), **numbers})
         log.write(json.dumps(history[-1]) + "\n")
         log.flush()
         bar.write(f"step {step}: loss {loss if loss is not None else float('nan'):.4f} {format_validation(numbers)}")
+        if numbers.get("sequence_abs_rel", float("inf")) < best:
+            save_weights(nets["model"], cfg.out / "best.safetensors",
+                         _weights_metadata(cfg, nets["model"], step, numbers, history))
 
     if start == 0:
         record(0, None)  # the starting point of the validation curve
@@ -622,7 +678,7 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     if cfg.data in ("stereo", "video"):
         check = lambda: validate_self_supervised(cfg.data, model, val, device, nets.get("pose_net"))
     else:
-        check = lambda: validate(model, *val, device)
+        check = lambda: validate(model, val, device)
     log = open(cfg.out / "log.jsonl", "a")
     bar = tqdm(total=cfg.steps, initial=start, desc="train-prior", unit="step", disable=not progress)
     source = Prefetch(stream, cfg.batch_size) if cfg.data_workers > 0 else InProcess(stream, cfg.batch_size)
@@ -634,11 +690,5 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
         source.close()
     bar.close()
     final = history[-1] if history else check()
-    save_weights(model, cfg.out / "weights.safetensors", {
-        "architecture": type(model).__name__, "prior": cfg.prior, "parameters": sum(p.numel() for p in model.parameters()),
-        "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""), "steps": cfg.steps,
-        "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
-        **({"poses_from": cfg.poses_from} if cfg.data == "video" else {}),
-        "validation": final, "history": history, "date": time.strftime("%Y-%m-%d"),
-    })
+    save_weights(model, cfg.out / "weights.safetensors", _weights_metadata(cfg, model, cfg.steps, final, history))
     return final

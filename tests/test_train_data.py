@@ -1,12 +1,15 @@
 """cvd train-prior's data modes: stereo losses, and one real training step of each mode."""
 
+import json
+
 import numpy as np
 import torch
 
 from cvd.losses import stereo_losses, warp_horizontal
 from cvd.models.pydnet import PyDNet
+from cvd.models.weights import read_weights
 from cvd.train_prior import (InProcess, Prefetch, RgbdViews, StereoPairs, SyntheticViews, TrainPriorConfig, batch_loss,
-                             train_prior)
+                             render_sequences, train_prior, validate)
 from tests.helpers import adam_losses, render_stereo_drive
 
 
@@ -84,3 +87,37 @@ def test_prefetch_hands_out_the_in_process_batches_and_states():
             assert ahead.state == here.state
     finally:
         ahead.close()
+
+
+class _Oracle(torch.nn.Module):
+    """Predicts the true depth of the validation images it is shown, times a factor per image."""
+
+    def __init__(self, images, depths, factors):
+        super().__init__()
+        self.table = {float(x.sum()): d * f for x, d, f in zip(images, depths, factors)}
+
+    def predict_depth(self, x):
+        return torch.stack([self.table[float(im.sum())] for im in x])
+
+
+def test_sequence_validation_needs_one_scale_per_sequence():
+    seq = render_sequences(64, 64, frames=4)
+    assert seq[0].shape == (12, 3, 64, 64) and seq[2].tolist() == [0] * 4 + [1] * 4 + [2] * 4
+    val = (seq[0][:2], seq[1][:2], *seq)
+    steady = validate(_Oracle(seq[0], seq[1], [2.0] * 12), val, "cpu")  # one wrong scale: nothing to see
+    assert steady["abs_rel"] < 1e-5 and steady["sequence_abs_rel"] < 1e-5 and steady["sequence_delta1"] == 1.0
+    flicker = validate(_Oracle(seq[0], seq[1], [1.0, 1.6] * 6), val, "cpu")  # right per image, not per sequence
+    assert flicker["abs_rel"] < 1e-5 and flicker["sequence_abs_rel"] > 0.15
+    assert set(flicker["sequence_abs_rel_by_kind"]) == {"room", "orbit", "street"}
+    assert 0.05 < flicker["sequence_constant_abs_rel"] < 2
+
+
+def test_synthetic_training_validates_on_sequences_and_keeps_the_best(tmp_path):
+    cfg = TrainPriorConfig(out=tmp_path / "run", steps=2, batch_size=1, width=128, height=64, val_every=1,
+                           val_views=2, checkpoint_every=1, threads=1, data_workers=0)
+    final = train_prior(cfg, progress=False)
+    assert 0 < final["sequence_abs_rel"] < 5 and (tmp_path / "run" / "best.safetensors").is_file()
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    best = min(log, key=lambda h: h["sequence_abs_rel"])
+    meta = read_weights(tmp_path / "run" / "best.safetensors")[1]
+    assert meta["steps"] == best["step"] and meta["validation"]["sequence_abs_rel"] == best["sequence_abs_rel"]

@@ -310,9 +310,15 @@ def _save_checkpoint(path: Path, key: str, model, opt, phase: str, done: int, hi
     os.replace(tmp, path)
 
 
+FULL_RATE_STEPS = 150  # shorter warm starts get a proportionally lower peak learning rate
+
+
 def warm_start_lr(step: int, steps: int, peak: float) -> float:
     """Learning rate of warm-start step ``step`` of ``steps``: linear warm-up over the first
-    tenth, then a cosine decay from ``peak`` to 5 % of it."""
+    tenth, then a cosine decay from the peak to 5 % of it. The peak is ``peak`` from
+    ``FULL_RATE_STEPS`` steps on and proportionally lower below: a short warm start at a high
+    rate leaves the network far from both the prior and its targets."""
+    peak = peak * min(1.0, steps / FULL_RATE_STEPS)
     warmup = max(1, steps // 10)
     if step < warmup:
         return peak * (step + 1) / warmup

@@ -26,4 +26,5 @@ def test_warm_start_lr_warms_up_then_decays_to_five_percent():
     assert all(a <= b for a, b in zip(lrs[:30], lrs[1:30]))  # warm-up rises
     assert all(a >= b for a, b in zip(lrs[30:], lrs[31:]))  # then falls
     assert lrs[-1] == pytest.approx(0.05 * peak, rel=1e-3)
-    assert warm_start_lr(0, 1, peak) == pytest.approx(peak)  # a one-step warm start still learns
+    short = [warm_start_lr(s, 20, peak) for s in range(20)]  # a short warm start stays gentler
+    assert max(short) == pytest.approx(peak * 20 / 150) and short[-1] < 0.1 * max(short)

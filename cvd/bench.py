@@ -182,12 +182,12 @@ def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None,
             "working_size": ft["working_size"], "pairs": ft["pairs"]}
 
 
-def _prior_row(clip: str, run: Path, clip_dir: Path, prior: BenchPrior | None) -> dict:
-    """The prior-only row of a run's prior stage."""
+def _prior_row(clip: str, run: Path, run_row: dict, clip_dir: Path, prior: BenchPrior | None) -> dict:
+    """The prior-only row of a run's prior stage (``run_row``: that run's row)."""
     method = _method("prior", prior)
     return {"clip": clip, "method": method, "exit": 0,
             **scores(prior_folder(run, _folder(clip_dir, method)), clip_dir / "gt"),
-            "seconds": {"prior": read_json(run / "report.json", "report")["seconds"]["prior"]}}
+            "seconds": {"prior": run_row["seconds"]["prior"]}}
 
 
 def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = True,
@@ -228,7 +228,7 @@ def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = Tru
             run = _folder(clip_dir, method)
             if row["exit"] == 0 and (first is None or prior is not None):
                 alone = _method("prior", prior)
-                rows.append(done.get((clip.name, alone)) or _prior_row(clip.name, run, clip_dir, prior))
+                rows.append(done.get((clip.name, alone)) or _prior_row(clip.name, run, row, clip_dir, prior))
             first = first or (run if row["exit"] == 0 else None)
             record(row)
     for prior in [BenchPrior(DEFAULT_PRIOR)] + list(priors):

@@ -35,8 +35,8 @@ from tqdm import tqdm
 from .cache import StageDir, fingerprint
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .flow import FlowStore
-from .geometry import (pixel_grid, relative_pose, rescale_intrinsics, sample, transform_points, triangulate_flow,
-                       unproject_pixels)
+from .geometry import (inverse_depth_normal_terms, pixel_grid, relative_pose, rescale_intrinsics, sample,
+                       transform_points, triangulate_flow, unproject_pixels)
 from .losses import edge_aware_smoothness, geometric_pair_losses
 from .models.base import MAX_DISP, MIN_DISP, disparity_to_depth, freeze_batch_norm
 from .models.weights import save_weights
@@ -61,7 +61,10 @@ class FinetuneConfig:
     after a linear warm-up over the first tenth of the steps and decayed by a cosine to 5 %;
     min_parallax_deg / min_views / max_spread / triangulation_max_gap: which
     triangulated pixels are trusted (parallax per pair, estimates per pixel,
-    spread of their depths around the median, largest pair gap used); prior_weight: warm-start weight of prior pixels;
+    spread of their depths around the median, largest pair gap used); far_sigma_px: flow noise (pixels
+    of the flow) behind the far-field bound on untrusted pixels (0: off), which keeps them at least as
+    far as their flow allows, up to far_max_ratio x the frame's median triangulated depth (see
+    :func:`far_field_bound`); prior_weight: warm-start weight of prior pixels;
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
     grad_clip: gradient-norm limit (0: off); diverge_factor: stop when an epoch's loss
@@ -84,6 +87,8 @@ class FinetuneConfig:
     triangulation_max_gap: int = 8
     min_views: int = 2
     max_spread: float = 0.1
+    far_sigma_px: float = 0.2
+    far_max_ratio: float = 20.0
     prior_weight: float = 0.1
     anchor_weight: float = 0.0
     smoothness_weight: float = 0.0
@@ -132,6 +137,7 @@ class ClipTensors:
         self.prior = torch.from_numpy(np.stack([cv2.resize(d, self.size, interpolation=cv2.INTER_AREA)
                                                 for d in prior.depth])).to(device)
         sx, sy = W / W0, H / H0
+        self.flow_scale = sx  # working pixels per pixel of the stored flow
         self.pairs, self.dropped = [], []
         flows, masks = [], []
         for i, j in store.pairs:
@@ -224,7 +230,9 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     gap 2^(k+1), so the first pass's trusted depth of every frame j is then moved along the
     flow into each frame i paired with it, as one more estimate for i. The median over all
     estimates is the target where trusted; elsewhere the prior, fitted per frame to it
-    (:func:`fit_inverse_depth`).
+    (:func:`fit_inverse_depth`), and no nearer than the far-field bound (:func:`far_field_bound`,
+    where it lies between ``FAR_MIN_RATIO`` and ``far_max_ratio`` times the frame's median
+    trusted depth).
     """
     N = len(clip.images)
     H, W = clip.prior.shape[-2:]
@@ -252,13 +260,58 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
         z = transform_points(a_from_b, unproject_pixels(target[None], d_b[None], clip.K[b][None]))[0, ..., 2]
         ok = clip.masks[row] & (at(trusted_b) > 0.5) & (d_b > 0) & (z > 0)
         moved[a].append(torch.where(ok, z, nan))
+    far = far_field_bound(clip, cfg)
     target = clip.prior.clone()
     trusted = torch.zeros_like(target, dtype=torch.bool)
     for k in range(N):
         med, ok = _combine(direct[k] + moved[k] or [nan], cfg)
-        target[k] = torch.where(ok, med, fit_inverse_depth(clip.prior[k], med, ok))
+        fill = fit_inverse_depth(clip.prior[k], med, ok)
+        if far is not None:
+            typical = med[ok].median() if ok.any() else fill.median()
+            bound = far[k].clamp_max(cfg.far_max_ratio * typical)
+            fill = torch.maximum(fill, torch.where(bound >= FAR_MIN_RATIO * typical, bound, 0.0))
+        target[k] = torch.where(ok, med, fill)
         trusted[k] = ok
     return target, trusted
+
+
+FAR_SIGMAS = 2.0  # the far-field bound is the depth at the inverse depth estimate plus this many sigmas
+FAR_MIN_PAIRS = 3  # pair directions a pixel needs for the bound (and for its own noise estimate)
+# The bound acts only beyond this multiple of the frame's median triangulated depth: nearer
+# untrusted pixels (depth edges, blur) keep the fitted prior. On the shaky rendered room (seed
+# 605) the bound without this limit made the untrusted pixels' target worse (AbsRel 0.17 -> 0.25
+# at 3.4-4.5 m); with it, indoor clips are unchanged and street keeps its gain.
+FAR_MIN_RATIO = 2.0
+
+
+@torch.no_grad()
+def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig) -> torch.Tensor | None:
+    """(N, H, W) lower bound on each pixel's depth from the flow of all its pairs, or None when off.
+
+    Distant points (sky, the end of a street) have too little parallax to triangulate, but
+    their flow still says how far they are at least: the joint least-squares inverse depth over
+    every pair (:func:`cvd.geometry.inverse_depth_normal_terms`) plus ``FAR_SIGMAS`` standard
+    deviations is an upper bound on the inverse depth. The flow noise behind the standard
+    deviation is the pixel's own residual per pair, at least ``far_sigma_px``. Pixels seen in
+    fewer than ``FAR_MIN_PAIRS`` pair directions get 0 (no bound); pixels whose bound on the
+    inverse depth is not positive get infinity (callers cap it)."""
+    if cfg.far_sigma_px <= 0:
+        return None
+    aa, ab, bb, n = (torch.zeros_like(clip.prior) for _ in range(4))
+    for p, (i, j) in enumerate(clip.pairs):
+        for d, (a, b) in enumerate(((i, j), (j, i))):
+            T = (clip.poses[b] @ torch.linalg.inv(clip.poses[a]))[None]
+            terms = inverse_depth_normal_terms(clip.flows[2 * p + d][None].float(), clip.K[a][None], clip.K[b][None], T)
+            m = clip.masks[2 * p + d]
+            for total, t in zip((aa, ab, bb), terms):
+                total[a] += torch.where(m, t[0], 0.0)
+            n[a] += m.float()
+    bb = bb.clamp_min(1e-12)
+    residual = ((aa - ab**2 / bb).clamp_min(0) / (n - 1).clamp_min(1)).sqrt()
+    sigma = torch.maximum(residual, torch.tensor(cfg.far_sigma_px * clip.flow_scale))
+    upper = ab / bb + FAR_SIGMAS * sigma / bb.sqrt()
+    bound = torch.where(upper > 0, 1.0 / upper.clamp_min(1e-12), torch.full_like(upper, float("inf")))
+    return torch.where(n >= FAR_MIN_PAIRS, bound, 0.0)
 
 
 def fit_inverse_depth(prior: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, min_pixels: int = 100) -> torch.Tensor:

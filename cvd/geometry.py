@@ -148,6 +148,24 @@ def rescale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple
     return A @ K
 
 
+def _flow_ray_equations(flow_ij: torch.Tensor, K_i: torch.Tensor, K_j: torch.Tensor, j_from_i: torch.Tensor):
+    """Per pixel x of camera i, the two linear equations ``A_k d = B_k`` (one per image axis) that
+    put the point at depth d on the ray of x onto x + flow_ij(x) in camera j; also the projective
+    factor ``n`` (the equations divided by n + B_z / d are image distances) and the rays in camera j.
+    Shapes: flow (B, H, W, 2) in; (B, H*W) each out, rays (B, H*W, 3)."""
+    B, H, W = flow_ij.shape[:3]
+    grid = pixel_grid(H, W, flow_ij.device, flow_ij.dtype).expand(B, H, W, 2)
+    rays = unproject_pixels(grid, torch.ones_like(grid[..., 0]), K_i).reshape(B, -1, 3)  # z = 1
+    rays_j = rays @ j_from_i[:, :3, :3].transpose(1, 2)
+    a = rays_j @ K_j.transpose(1, 2)
+    b = (K_j @ j_from_i[:, :3, 3:])[:, None, :, 0]  # (B, 1, 3)
+    target = (grid + flow_ij).reshape(B, -1, 2)
+    u, v = target[..., 0], target[..., 1]
+    A1, B1 = a[..., 0] - u * a[..., 2], u * b[..., 2] - b[..., 0]
+    A2, B2 = a[..., 1] - v * a[..., 2], v * b[..., 2] - b[..., 1]
+    return A1, B1, A2, B2, a[..., 2], rays_j
+
+
 def triangulate_flow(
     flow_ij: torch.Tensor, K_i: torch.Tensor, K_j: torch.Tensor, j_from_i: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -162,17 +180,32 @@ def triangulate_flow(
         depth: (B, H, W) (<= 0 where the geometry is degenerate); parallax: (B, H, W) degrees.
     """
     B, H, W = flow_ij.shape[:3]
-    grid = pixel_grid(H, W, flow_ij.device, flow_ij.dtype).expand(B, H, W, 2)
-    rays = unproject_pixels(grid, torch.ones_like(grid[..., 0]), K_i).reshape(B, -1, 3)  # z = 1
-    rays_j = rays @ j_from_i[:, :3, :3].transpose(1, 2)
-    a = rays_j @ K_j.transpose(1, 2)
-    b = (K_j @ j_from_i[:, :3, 3:])[:, None, :, 0]  # (B, 1, 3)
-    target = (grid + flow_ij).reshape(B, -1, 2)
-    u, v = target[..., 0], target[..., 1]
-    A1, B1 = a[..., 0] - u * a[..., 2], u * b[..., 2] - b[..., 0]
-    A2, B2 = a[..., 1] - v * a[..., 2], v * b[..., 2] - b[..., 1]
+    A1, B1, A2, B2, _, rays_j = _flow_ray_equations(flow_ij, K_i, K_j, j_from_i)
     depth = (A1 * B1 + A2 * B2) / (A1**2 + A2**2).clamp_min(1e-12)
     point_j = depth[..., None] * rays_j + j_from_i[:, None, :3, 3]
     cos = F.cosine_similarity(rays_j, point_j, dim=-1).clamp(-1, 1)
     parallax = torch.rad2deg(torch.acos(cos))
     return depth.reshape(B, H, W), parallax.reshape(B, H, W)
+
+
+def inverse_depth_normal_terms(
+    flow_ij: torch.Tensor, K_i: torch.Tensor, K_j: torch.Tensor, j_from_i: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Normal-equation terms of every pixel's inverse depth rho in camera i from its flow.
+
+    The image distance between x + flow_ij(x) and the projection of the point at inverse
+    depth rho is, to first order in rho, |a - rho b| (pixels, a and b 2-vectors). Summed over
+    pairs, ``ab / bb`` is the joint least-squares rho, well defined also for distant points (rho
+    near 0, where depth triangulation breaks down); ``aa - ab^2 / bb`` is its squared residual
+    and ``sigma / sqrt(bb)`` its standard deviation for flow noise of sigma pixels.
+
+    Args:
+        flow_ij: (B, H, W, 2); K_i, K_j: (B, 3, 3); j_from_i: (B, 4, 4).
+    Returns:
+        aa, ab, bb: (B, H, W).
+    """
+    B, H, W = flow_ij.shape[:3]
+    A1, B1, A2, B2, n, _ = _flow_ray_equations(flow_ij, K_i, K_j, j_from_i)
+    n2 = (n * n).clamp_min(1e-12)
+    return tuple(t.reshape(B, H, W) / n2.reshape(B, H, W)
+                 for t in (A1**2 + A2**2, A1 * B1 + A2 * B2, B1**2 + B2**2))

@@ -1,9 +1,14 @@
-"""Pieces of the fine-tuning stage: the prior's disparity fit, the warm-start schedule."""
+"""Pieces of the fine-tuning stage: the prior's disparity fit, the far-field bound, the warm-start schedule."""
 
+from types import SimpleNamespace
+
+import numpy as np
 import pytest
 import torch
 
-from cvd.finetune import fit_inverse_depth, warm_start_lr
+from cvd.finetune import FinetuneConfig, far_field_bound, fit_inverse_depth, warm_start_lr
+from cvd.geometry import relative_pose, rigid_flow
+from cvd.synth import SynthConfig, render_clip
 
 
 def test_prior_fit_recovers_scale_and_shift_in_disparity():
@@ -28,3 +33,38 @@ def test_warm_start_lr_warms_up_then_decays_to_five_percent():
     assert lrs[-1] == pytest.approx(0.05 * peak, rel=1e-3)
     short = [warm_start_lr(s, 20, peak) for s in range(20)]  # a short warm start stays gentler
     assert max(short) == pytest.approx(peak * 20 / 150) and short[-1] < 0.1 * max(short)
+
+
+@pytest.fixture(scope="module")
+def street_gt(tmp_path_factory):
+    """A rendered street (sky at 350 m) as far_field_bound reads a clip: ground-truth flow of
+    every pair up to gap 8, and the ground-truth depth."""
+    clip = render_clip(SynthConfig(scene="street", frames=12, width=160, height=96, seed=17),
+                       tmp_path_factory.mktemp("street"))
+    cams = clip.read_cameras()
+    depth = torch.from_numpy(np.stack([clip.read_depth(f.name) for f in cams.frames]))
+    K = torch.tensor(np.stack([f.K for f in cams.frames]), dtype=torch.float32)
+    poses = torch.tensor(np.stack([f.cam_from_world for f in cams.frames]), dtype=torch.float32)
+    pairs = [(i, j) for i in range(12) for j in range(i + 1, 12) if j - i in (1, 2, 4, 8)]
+    flows, masks = [], []
+    for i, j in pairs:
+        for a, b in ((i, j), (j, i)):
+            flow, _, visible = rigid_flow(depth[a][None], depth[b][None], K[a][None], K[b][None],
+                                          relative_pose(poses[a][None], poses[b][None]))
+            flows.append(flow[0])
+            masks.append(visible[0])
+    view = SimpleNamespace(pairs=pairs, poses=poses, K=K, flows=torch.stack(flows), masks=torch.stack(masks),
+                           prior=torch.ones_like(depth), flow_scale=1.0)
+    return view, depth
+
+
+def test_far_field_bound_is_a_lower_bound_that_reaches_the_sky(street_gt):
+    clip, depth = street_gt
+    bound = far_field_bound(clip, FinetuneConfig(far_sigma_px=0.2))
+    seen = bound > 0
+    assert seen.float().mean() > 0.8  # pixels in fewer than 3 pair directions get no bound
+    assert ((bound <= 1.001 * depth) | ~seen).float().mean() > 0.999  # never nearer than the truth
+    sky = seen & (depth > 300)
+    assert sky.float().mean() > 0.05
+    assert bound[sky].median() > 50  # far beyond what triangulation trusts (tens of metres)
+    assert far_field_bound(clip, FinetuneConfig(far_sigma_px=0)) is None

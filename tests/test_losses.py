@@ -5,7 +5,7 @@ import math
 import numpy as np
 import torch
 
-from cvd.geometry import relative_pose, rigid_flow, triangulate_flow
+from cvd.geometry import inverse_depth_normal_terms, relative_pose, rigid_flow, triangulate_flow
 from cvd.losses import geometric_pair_losses, robust
 from cvd.models.base import disparity_to_depth
 from cvd.models.pydnet import PyDNet
@@ -77,6 +77,28 @@ def test_triangulation_recovers_ground_truth_depth(room_clip):
     assert ok.float().mean() > 0.3
     rel = ((depth - d_i).abs() / d_i)[ok]
     assert rel.median() < 1e-3 and rel.max() < 0.05
+
+
+def test_inverse_depth_terms_match_hand_computed_values():
+    _, _, flow, _, K, T = _tiny_pair(0.5)
+    _, ab, bb = inverse_depth_normal_terms(flow, K, K, T)
+    # a 0.5 px shift for a 0.5 baseline at fx = 2: inverse depth 0.5; bb = (fx * tx)^2 = 1
+    assert torch.allclose(ab / bb, torch.full_like(ab, 0.5), atol=1e-5)
+    assert torch.allclose(bb, torch.ones_like(bb), atol=1e-5)
+    _, ab0, _ = inverse_depth_normal_terms(torch.zeros_like(flow), K, K, T)  # no flow: a point at infinity
+    assert ab0.abs().max() < 1e-6
+
+
+def test_inverse_depth_terms_recover_ground_truth_also_at_low_parallax(room_clip):
+    d_i, d_j, K_i, K_j, T = _gt_pair(room_clip, 2, 3)  # neighbours: little parallax
+    flow, _, visible = rigid_flow(d_i, d_j, K_i, K_j, T)
+    aa, ab, bb = inverse_depth_normal_terms(flow, K_i, K_j, T)
+    _, parallax = triangulate_flow(flow, K_i, K_j, T)
+    ok = visible & (bb > 1e-3)
+    assert ok.float().mean() > 0.5 and (ok & (parallax < 0.5)).sum() > 100
+    rel = ((ab / bb - 1 / d_i).abs() * d_i)[ok]
+    assert rel.median() < 1e-3 and rel.max() < 0.05
+    assert (aa - ab**2 / bb)[ok].median() < 1e-4  # exact flow: no residual (squared pixels)
 
 
 def test_gradients_reach_the_network(room_clip):

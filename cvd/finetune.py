@@ -300,7 +300,7 @@ def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig) -> torch.Tensor | No
     aa, ab, bb, n = (torch.zeros_like(clip.prior) for _ in range(4))
     for p, (i, j) in enumerate(clip.pairs):
         for d, (a, b) in enumerate(((i, j), (j, i))):
-            T = (clip.poses[b] @ torch.linalg.inv(clip.poses[a]))[None]
+            T = relative_pose(clip.poses[a][None], clip.poses[b][None])
             terms = inverse_depth_normal_terms(clip.flows[2 * p + d][None].float(), clip.K[a][None], clip.K[b][None], T)
             m = clip.masks[2 * p + d]
             for total, t in zip((aa, ab, bb), terms):

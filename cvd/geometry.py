@@ -151,7 +151,8 @@ def rescale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple
 def _flow_ray_equations(flow_ij: torch.Tensor, K_i: torch.Tensor, K_j: torch.Tensor, j_from_i: torch.Tensor):
     """Per pixel x of camera i, the two linear equations ``A_k d = B_k`` (one per image axis) that
     put the point at depth d on the ray of x onto x + flow_ij(x) in camera j; also the projective
-    factor ``n`` (the equations divided by n + B_z / d are image distances) and the rays in camera j.
+    factor ``n`` (with rho = 1/d, ``(A_k - rho B_k) / n`` is, to first order in rho, the image
+    distance along axis k) and the rays in camera j.
     Shapes: flow (B, H, W, 2) in; (B, H*W) each out, rays (B, H*W, 3)."""
     B, H, W = flow_ij.shape[:3]
     grid = pixel_grid(H, W, flow_ij.device, flow_ij.dtype).expand(B, H, W, 2)

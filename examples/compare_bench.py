@@ -2,8 +2,8 @@
 
     python examples/compare_bench.py runs/bench_quick_a runs/bench_quick_b
 
-Prints, per clip and method, AbsRel, consistency and end-to-end time of both runs and the
-differences, then the median and largest absolute AbsRel difference.
+Prints, per clip and method, AbsRel, consistency and end-to-end time of both runs side by side,
+then the median and largest absolute AbsRel difference over the rows both runs finished.
 """
 
 import argparse
@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 
-def _rows(folder: Path) -> dict:
+def _rows(folder: Path) -> tuple[dict, float | None]:
     results = json.loads((folder / "results.json").read_text())
     return {(r["clip"], r["method"]): r for r in results["rows"]}, results.get("seconds")
 

@@ -104,6 +104,10 @@ class FinetuneConfig:
             raise CvdError(f"finetune.resolution must be in [0.1, 1], got {self.resolution}")
         if self.epochs < 0 or self.warm_start_steps < 0 or self.pairs_per_batch < 1 or self.warm_start_batch < 1:
             raise CvdError("finetune.epochs and warm_start_steps must be >= 0, batch sizes >= 1")
+        if self.far_sigma_px < 0 or self.far_max_ratio <= FAR_MIN_RATIO:
+            raise CvdError(f"finetune.far_sigma_px must be >= 0 (0: off) and finetune.far_max_ratio above "
+                           f"{FAR_MIN_RATIO:g}, got {self.far_sigma_px} and {self.far_max_ratio}",
+                           hint="the defaults are far_sigma_px = 0.2 and far_max_ratio = 20")
 
 
 @dataclass

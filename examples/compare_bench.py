@@ -8,11 +8,16 @@ then the median and largest absolute AbsRel difference over the rows both runs f
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
 def _rows(folder: Path) -> tuple[dict, float | None]:
-    results = json.loads((folder / "results.json").read_text())
+    path = folder / "results.json"
+    if not path.is_file():
+        print(f"compare_bench: error: {path} does not exist\nhint: give folders written by cvd bench --out", file=sys.stderr)
+        sys.exit(2)
+    results = json.loads(path.read_text())
     return {(r["clip"], r["method"]): r for r in results["rows"]}, results.get("seconds")
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from cvd.errors import CvdError
 from cvd.finetune import FinetuneConfig, far_field_bound, fit_inverse_depth, warm_start_lr
 from cvd.geometry import relative_pose, rigid_flow
 from cvd.synth import SynthConfig, render_clip
@@ -68,3 +69,9 @@ def test_far_field_bound_is_a_lower_bound_that_reaches_the_sky(street_gt):
     assert sky.float().mean() > 0.05
     assert bound[sky].median() > 50  # far beyond what triangulation trusts (tens of metres)
     assert far_field_bound(clip, FinetuneConfig(far_sigma_px=0)) is None
+
+
+@pytest.mark.parametrize("bad", [{"far_sigma_px": -0.1}, {"far_max_ratio": 1.5}])
+def test_far_field_settings_are_checked(bad):
+    with pytest.raises(CvdError, match="far_"):
+        FinetuneConfig(**bad).validate()

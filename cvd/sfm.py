@@ -22,6 +22,7 @@ import cv2  # noqa: F401  -- must be imported before pycolmap: the other order c
 import pycolmap  # isort: skip
 
 import logging
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -382,7 +383,8 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING  # COLMAP's INFO lines run to thousands per clip
     try:
-        rec, mapper, diagnostics = _run_colmap(frames, cfg, root, threads if threads > 0 else -1)
+        # a count, not COLMAP's -1: with -1 it warns about SIFT memory per thread, which frames this small do not need
+        rec, mapper, diagnostics = _run_colmap(frames, cfg, root, threads if threads > 0 else os.cpu_count() or 1)
     finally:
         pycolmap.logging.minloglevel = level
     n = len(frames.frames)

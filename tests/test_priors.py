@@ -92,6 +92,13 @@ def test_onnx_export_matches_pytorch(tmp_path, name):
     assert onnx_max_difference(path, net, 192, 128, batch=3) < 1e-4
 
 
+def test_export_without_onnx_package_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "onnx", None)  # makes ``import onnx`` raise ImportError
+    with pytest.raises(CvdError, match="needs the onnx package"):
+        export_onnx(build_prior("pydnet"), tmp_path / "x.onnx", 128, 64)
+    assert not any(tmp_path.iterdir())
+
+
 def test_export_model_command(tmp_path):
     out = tmp_path / "onnx" / "pydnet.onnx"
     run = subprocess.run([sys.executable, "-m", "cvd", "export-model", "--onnx", str(out), "--size", "256x128"],

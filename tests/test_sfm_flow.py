@@ -153,7 +153,9 @@ def test_real_short_clip_finishes_or_stops_cleanly(tmp_path):
     if p.returncode == 0:
         assert (tmp_path / "out" / "cameras.json").is_file()
     else:
-        assert p.stderr.startswith("cvd: error: structure from motion")
+        # COLMAP's own warnings may come first; cvd's cause and hint are the last two lines
+        cause, hint = p.stderr.strip().splitlines()[-2:]
+        assert cause.startswith("cvd: error: structure from motion") and hint.startswith("hint: ")
 
 
 def test_moving_objects_with_masks(tmp_path):

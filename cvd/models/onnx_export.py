@@ -34,6 +34,10 @@ class DepthOutput(nn.Module):
 
 def export_onnx(prior: DepthNet, path: Path, width: int, height: int) -> Path:
     """Write ``prior`` as ONNX for ``width`` x ``height`` inputs, atomically."""
+    try:
+        import onnx  # noqa: F401  torch's exporter needs it to write the graph
+    except ImportError:
+        raise CvdError("exporting ONNX needs the onnx package", hint="pip install 'cvd[onnx]'") from None
     net = DepthOutput(prior).cpu().eval()  # eval on the wrapper: the exporter restores its mode on every child
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -62,6 +62,8 @@ def test_supervised_steps_lower_the_loss(name):
 def test_fine_tuning_keeps_batch_norm_statistics():
     net = build_prior("fastmde").train()
     freeze_batch_norm(net)
+    net.eval().train()  # fine-tuning switches modes around every evaluation; the freeze must survive it
+    assert not any(m.training for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d))
     before = {k: v.clone() for k, v in net.state_dict().items() if "running" in k}
     net(torch.rand(2, 3, 64, 96))[0].mean().backward()
     after = net.state_dict()

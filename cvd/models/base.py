@@ -42,6 +42,16 @@ class DepthNet(nn.Module):
 
     multiple: int = 64
     encoder: nn.Module
+    frozen_batch_norm: bool = False
+
+    def train(self, mode: bool = True) -> "DepthNet":
+        """As :meth:`nn.Module.train`, except that BatchNorm layers stay in eval mode after :func:`freeze_batch_norm`."""
+        super().train(mode)
+        if self.frozen_batch_norm:
+            for m in self.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        return self
 
     def predict_disparity(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) RGB in [0, 1], any size -> (B, 1, H, W) normalised disparity (finest head, upsampled)."""
@@ -57,11 +67,13 @@ class DepthNet(nn.Module):
         return disparity_to_depth(self.predict_disparity(image))[:, 0]
 
 
-def freeze_batch_norm(model: nn.Module) -> None:
-    """Put every BatchNorm layer in eval mode with frozen affine parameters: fine-tuning on one
-    video in small batches must not overwrite statistics learnt from many scenes."""
+def freeze_batch_norm(model: DepthNet) -> None:
+    """Keep every BatchNorm layer in eval mode, also across later ``model.train()`` calls, with
+    frozen affine parameters: fine-tuning on one video in small batches must not overwrite
+    statistics learnt from many scenes."""
+    model.frozen_batch_norm = True
+    model.train(model.training)
     for m in model.modules():
         if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            m.eval()
             for p in m.parameters():
                 p.requires_grad_(False)

@@ -57,7 +57,8 @@ class FinetuneConfig:
     the paper); min_valid_fraction: pairs with less valid flow are dropped;
     warm_start_steps: steps fitting the triangulated depth before the epochs
     (0: start from the prior); warm_start_batch: frames per warm-start step;
-    warm_start_lr: peak Adam learning rate of the warm start (``lr`` is the epochs'), reached
+    warm_start_lr: peak Adam learning rate of the warm start (``lr`` is the epochs'; times the
+    prior's ``warm_start_lr_scale``, 1/3 for lapdepth-lite), reached
     after a linear warm-up over the first tenth of the steps and decayed by a cosine to 5 %;
     min_parallax_deg / min_views / max_spread / triangulation_max_gap: which
     triangulated pixels are trusted (parallax per pair, estimates per pixel,
@@ -455,7 +456,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         N = len(clip.images)
         bar = tqdm(total=steps, initial=done, desc="warm start", unit="step", disable=not progress)
         while done < steps:
-            set_lr(warm_start_lr(done, steps, cfg.warm_start_lr))
+            set_lr(warm_start_lr(done, steps, cfg.warm_start_lr * model.warm_start_lr_scale))
             frames = rng.choice(N, size=min(cfg.warm_start_batch, N), replace=False)
             idx = torch.from_numpy(frames).to(device)
             depth = _depth(model, clip.images[idx], scale)

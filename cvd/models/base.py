@@ -43,6 +43,7 @@ class DepthNet(nn.Module):
     multiple: int = 64
     encoder: nn.Module
     frozen_batch_norm: bool = False
+    warm_start_lr_scale: float = 1.0  # multiplies finetune.warm_start_lr: some architectures need a gentler warm start
 
     def train(self, mode: bool = True) -> "DepthNet":
         """As :meth:`nn.Module.train`, except that BatchNorm layers stay in eval mode after :func:`freeze_batch_norm`."""

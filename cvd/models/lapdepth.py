@@ -48,6 +48,8 @@ class LapDepthLite(DepthNet):
     """MobileNetV3-like encoder, dilated context at 1/16, Laplacian-pyramid residual decoder; 4 output scales."""
 
     multiple = 16
+    # measured on the quick bench room clip: a 3e-3 warm start diverges once BatchNorm is frozen, 1e-3 gives AbsRel 0.027
+    warm_start_lr_scale = 1 / 3
 
     def __init__(self):
         super().__init__()

@@ -8,7 +8,8 @@ Renders training clips (room, orbit, street; seeds 801-803) and held-out clips o
 with the pose network and once with the clips' exact poses (what ``cvd process`` results give,
 ``--poses-from sfm``) -- and scores the per-frame prior on the held-out clips before and after
 (AbsRel and delta1 with one scale per sequence, as ``cvd eval``). Prints the table and the
-held-out photometric loss at every validation.
+held-out photometric loss at every validation. ``--start untrained`` starts from a randomly
+initialised PyD-Net instead (seed 0), to show what self-supervision alone learns.
 """
 
 from __future__ import annotations
@@ -21,8 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+import torch
+
 from cvd.metrics import evaluate
-from cvd.models.weights import DEFAULT_WEIGHTS
+from cvd.models import build_prior
+from cvd.models.weights import DEFAULT_WEIGHTS, save_weights
 from cvd.result import ResultFolder
 
 TRAIN = [("room", 801), ("orbit", 802), ("street", 803)]
@@ -57,16 +61,24 @@ def main():
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--frames", type=int, default=40, help="frames per rendered clip")
     ap.add_argument("--lr", type=float, default=5e-5)
+    ap.add_argument("--start", choices=("shipped", "untrained"), default="shipped",
+                    help="starting depth weights: the shipped PyD-Net or a random initialisation")
     args = ap.parse_args()
+    start = DEFAULT_WEIGHTS
+    if args.start == "untrained":
+        start = args.out / "untrained.safetensors"
+        torch.manual_seed(0)
+        net = build_prior("pydnet")
+        save_weights(net, start, {"architecture": type(net).__name__, "note": "random initialisation, seed 0"})
     train_dir = args.out / "train_clips"
     for scene, seed in TRAIN:
         render(train_dir / f"{scene}_{seed}", scene, seed, args.frames)
     held = [render(args.out / "held_out" / f"{scene}_{seed}", scene, seed, args.frames) for scene, seed in HELD_OUT]
-    results = {"before": held_out_scores(DEFAULT_WEIGHTS, held, args.out / "pred_before")}
+    results = {"start": args.start, "before": held_out_scores(start, held, args.out / "pred_before")}
     for poses in ("network", "sfm"):
         run = args.out / f"run_{poses}"
         if not (run / "weights.safetensors").is_file():
-            cvd("train-prior", "--data", "video", train_dir, "--poses-from", poses, "--weights", DEFAULT_WEIGHTS,
+            cvd("train-prior", "--data", "video", train_dir, "--poses-from", poses, "--weights", start,
                 "--steps", args.steps, "--lr", args.lr, "--batch-size", 4, "--size", "320x192", "--val-every", 50,
                 "--out", run, "--quiet", "--resume")
         log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]

@@ -49,9 +49,8 @@ class DepthNet(nn.Module):
         """As :meth:`nn.Module.train`, except that BatchNorm layers stay in eval mode after :func:`freeze_batch_norm`."""
         super().train(mode)
         if self.frozen_batch_norm:
-            for m in self.modules():
-                if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                    m.eval()
+            for m in batch_norm_layers(self):
+                m.eval()
         return self
 
     def predict_disparity(self, image: torch.Tensor) -> torch.Tensor:
@@ -74,7 +73,11 @@ def freeze_batch_norm(model: DepthNet) -> None:
     statistics learnt from many scenes."""
     model.frozen_batch_norm = True
     model.train(model.training)
-    for m in model.modules():
-        if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            for p in m.parameters():
-                p.requires_grad_(False)
+    for m in batch_norm_layers(model):
+        for p in m.parameters():
+            p.requires_grad_(False)
+
+
+def batch_norm_layers(model: nn.Module) -> list[nn.Module]:
+    """The BatchNorm layers of ``model`` (none in PyD-Net)."""
+    return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]

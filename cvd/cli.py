@@ -59,7 +59,7 @@ def _cmd_train_prior(args) -> int:
     cfg = TrainPriorConfig(prior=args.prior, data=args.data, data_dir=args.data_dir, out=args.out, steps=args.steps,
                            batch_size=args.batch_size, lr=args.lr, width=w, height=h, val_every=args.val_every,
                            seed=args.seed, threads=args.threads, poses_from=args.poses_from, hfov=args.hfov,
-                           data_workers=args.data_workers, device=args.device, init=args.weights,
+                           frame_gap=args.frame_gap, keep_prior=args.keep_prior, data_workers=args.data_workers, device=args.device, init=args.weights,
                            command="cvd " + " ".join(sys.argv[1:]))
     final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
     print(f"weights: {cfg.out / 'weights.safetensors'}  {format_validation(final)}")
@@ -291,6 +291,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "the SfM poses of cvd result folders under DATA_DIR (e.g. the output of cvd batch)")
     p.add_argument("--hfov", type=float, default=60.0,
                    help="--data video: horizontal field of view of clips without cameras.json (default: 60)")
+    p.add_argument("--frame-gap", type=int, default=1, metavar="N",
+                   help="--data video: each target frame t is supervised by frames t-N and t+N; a wider gap "
+                        "gives more parallax on slow footage (default: 1)")
+    p.add_argument("--keep-prior", type=float, default=0.0, metavar="W",
+                   help="--data video with --weights: add W x the supervised loss towards the starting weights' "
+                        "depth (a frozen copy), so that what the video leaves unconstrained -- far, textureless "
+                        "or static regions -- stays near the prior (default: 0)")
     p.add_argument("--out", type=Path, default=Path("runs/prior"), help="run folder (default: runs/prior)")
     p.add_argument("--steps", type=int, default=4000, help="optimiser steps (default: 4000)")
     p.add_argument("--batch-size", type=int, default=8, help="images per step (default: 8)")

@@ -79,6 +79,8 @@ class TrainPriorConfig:
     threads: int = 0
     poses_from: str = "network"
     hfov: float = 60.0
+    frame_gap: int = 1
+    keep_prior: float = 0.0
     data_workers: int = 1
     device: str = "auto"
     init: Path | None = None
@@ -88,12 +90,14 @@ class TrainPriorConfig:
         if self.width % 64 or self.height % 64:
             raise CvdError(f"training size {self.width}x{self.height} must be a multiple of 64 on both sides",
                            hint="use e.g. --size 320x192")
-        if self.steps < 1 or self.batch_size < 1:
-            raise CvdError("--steps and --batch-size must be positive")
+        if self.steps < 1 or self.batch_size < 1 or self.frame_gap < 1:
+            raise CvdError("--steps, --batch-size and --frame-gap must be positive")
         if self.data not in DATA_MODES:
             raise CvdError(f"unknown --data {self.data!r}", hint=f"use one of {', '.join(DATA_MODES)}")
         if self.poses_from not in POSE_SOURCES:
             raise CvdError(f"unknown --poses-from {self.poses_from!r}", hint=f"use one of {', '.join(POSE_SOURCES)}")
+        if self.keep_prior < 0 or (self.keep_prior > 0 and (self.data != "video" or self.init is None)):
+            raise CvdError("--keep-prior takes a weight >= 0 and needs --data video and --weights (the prior to keep)")
         if self.data != "synthetic" and self.data_dir is None:
             raise CvdError(f"--data {self.data} needs a folder", hint=f"cvd train-prior --data {self.data} DIR ...")
 
@@ -221,22 +225,22 @@ class StereoPairs(_FolderSource):
 
 
 class VideoTriplets(_FolderSource):
-    """Frame triplets (t - 1, t, t + 1) from the clips under DIR, for self-supervision: video files
+    """Frame triplets (t - gap, t, t + gap) from the clips under DIR, for self-supervision: video files
     (read at about ``VIDEO_FPS``), image folders and cvd result folders (``frames/`` +
     ``cameras.json``, e.g. the output of ``cvd batch``). Frames are kept in memory at the training
     size, at most ``MAX_CLIP_FRAMES`` per clip. K comes from a result folder's cameras, else from
-    ``hfov``. With ``poses_from="sfm"`` only result folders count, triplets need three registered
-    frames, and the poses' translation is divided by the clip's median depth so that it matches the
+    ``hfov``. A wider ``gap`` gives more parallax per triplet. With ``poses_from="sfm"`` only result
+    folders count, triplets need three registered frames, and the poses' translation is divided by the clip's median depth so that it matches the
     network's units. The last ``HELD_OUT`` share of each clip's triplets is the validation split."""
 
     def __init__(self, root: Path, seed: int, width: int, height: int, split: str = "train",
-                 poses_from: str = "network", hfov: float = 60.0):
+                 poses_from: str = "network", hfov: float = 60.0, gap: int = 1):
         root = Path(root)
         self.clips, triplets = [], []
         for path in self._clip_paths(root, poses_from == "sfm"):
             clip = self._load(path, width, height, hfov, poses_from == "sfm")
             ok = clip["registered"]
-            centre = [t for t in range(1, len(ok) - 1) if ok[t - 1] and ok[t] and ok[t + 1]]
+            centre = [t for t in range(gap, len(ok) - gap) if ok[t - gap] and ok[t] and ok[t + gap]]
             if centre:
                 triplets += [(len(self.clips), t) for t in held_out_split(centre, split)]
                 self.clips.append(clip)
@@ -245,6 +249,7 @@ class VideoTriplets(_FolderSource):
                            hint="expected videos, image folders or cvd result folders"
                                 + (" (registered frames, from cvd process)" if poses_from == "sfm" else ""))
         super().__init__(triplets, seed, width, height)
+        self.gap = gap
         self.flip = poses_from == "network"  # a mirrored clip needs mirrored SfM poses; the pose network learns them
 
     @staticmethod
@@ -284,14 +289,15 @@ class VideoTriplets(_FolderSource):
                 "registered": registered}
 
     def batch(self, n: int, augment: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(n, 3, 3, H, W) frames (t - 1, t, t + 1) in [0, 1], (n, 3, 3) K and (n, 3, 4, 4) cam_from_world
+        """(n, 3, 3, H, W) frames (t - gap, t, t + gap) in [0, 1], (n, 3, 3) K and (n, 3, 4, 4) cam_from_world
         (identity without SfM poses). Augmented: one colour change per triplet; half mirrored when poses
         come from the pose network."""
         frames, Ks, poses = [], [], []
         for k in self._picks(n, augment):
             c, t = self.items[k]
             clip = self.clips[c]
-            imgs = [clip["frames"][i].astype(np.float32) / 255 for i in (t - 1, t, t + 1)]
+            frame_ids = (t - self.gap, t, t + self.gap)
+            imgs = [clip["frames"][i].astype(np.float32) / 255 for i in frame_ids]
             K = clip["K"].copy()
             if augment:
                 imgs = augment_colour(imgs, self.rng)
@@ -300,7 +306,7 @@ class VideoTriplets(_FolderSource):
                     K[0, 2] = self.size[0] - 1 - K[0, 2]
             frames.append(np.stack(imgs).transpose(0, 3, 1, 2))
             Ks.append(K)
-            poses.append(clip["poses"][t - 1:t + 2])
+            poses.append(clip["poses"][list(frame_ids)])
         return torch.from_numpy(np.stack(frames)), torch.from_numpy(np.stack(Ks)), torch.from_numpy(np.stack(poses))
 
 
@@ -417,11 +423,12 @@ class InProcess:
         pass
 
 
-def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor) -> torch.Tensor:
+def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor, lam: float = 0.85) -> torch.Tensor:
     """Scale-invariant log loss + gradient matching at every output scale.
 
     Depth is normalised by each image's median, so the network learns a median
-    depth of about 1 unit. Coarser heads are upsampled to the finest head's size.
+    depth of about 1 unit (``lam`` < 1; with ``lam = 1`` the loss ignores scale
+    altogether). Coarser heads are upsampled to the finest head's size.
     """
     B = depth.shape[0]
     med = torch.stack([d[d > 0].median() for d in depth]).view(B, 1, 1)
@@ -431,7 +438,7 @@ def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor) -> torch.T
     for level, disp in enumerate(outputs):
         d = disparity_to_depth(F.interpolate(disp, size=size, mode="bilinear", align_corners=False))[:, 0]
         w = 0.5**level
-        total = total + w * (scale_invariant_log_loss(d, gt, mask)
+        total = total + w * (scale_invariant_log_loss(d, gt, mask, lam)
                              + GRADIENT_WEIGHT * gradient_matching_loss(d, gt, mask))
     return total
 
@@ -449,26 +456,35 @@ def stereo_loss(model: DepthNet, left: torch.Tensor, right: torch.Tensor) -> tor
 
 
 def video_loss(model: DepthNet, pose_net: PoseNet | None, frames: torch.Tensor, K: torch.Tensor,
-               poses: torch.Tensor) -> torch.Tensor:
+               poses: torch.Tensor, anchor: DepthNet | None = None, keep_weight: float = 0.0) -> torch.Tensor:
     """Self-supervision of the middle frame of (B, 3, 3, H, W) triplets by its neighbours, with motion
-    from ``pose_net``, or from (B, 3, 4, 4) SfM ``poses`` when it is None."""
+    from ``pose_net``, or from (B, 3, 4, 4) SfM ``poses`` when it is None. With a frozen ``anchor``
+    network, ``keep_weight`` x the fully scale-invariant supervised loss towards its depth keeps the
+    shape of what the video does not constrain (far, textureless or static regions) near the
+    starting prior, and leaves the scale to the video."""
     target, sources = frames[:, 1], [frames[:, 0], frames[:, 2]]
     if pose_net is not None:
         motion = [pose_net(target, src) for src in sources]
     else:
         motion = [relative_pose(poses[:, 1], poses[:, k]) for k in (0, 2)]
-    outputs = model(target.contiguous(memory_format=torch.channels_last))
-    return monocular_video_losses(outputs, target, sources, K, motion, VIDEO_SMOOTHNESS)["total"]
+    target = target.contiguous(memory_format=torch.channels_last)
+    outputs = model(target)
+    total = monocular_video_losses(outputs, target, sources, K, motion, VIDEO_SMOOTHNESS)["total"]
+    if anchor is not None:
+        with torch.no_grad():
+            kept = disparity_to_depth(anchor(target)[0])[:, 0]
+        total = total + keep_weight * supervised_loss(outputs[:1], kept, lam=1.0)  # finest head vs finest head
+    return total
 
 
 def batch_loss(data: str, model: DepthNet, batch: tuple[torch.Tensor, ...], device,
-               pose_net: PoseNet | None = None) -> torch.Tensor:
-    """The training loss of one batch for a data mode."""
+               pose_net: PoseNet | None = None, anchor: DepthNet | None = None, keep_weight: float = 0.0) -> torch.Tensor:
+    """The training loss of one batch for a data mode (``anchor``, ``keep_weight``: see :func:`video_loss`)."""
     batch = [t.to(device) for t in batch]
     if data == "stereo":
         return stereo_loss(model, *batch)
     if data == "video":
-        return video_loss(model, pose_net, *batch)
+        return video_loss(model, pose_net, *batch, anchor=anchor, keep_weight=keep_weight)
     return supervised_loss(model(batch[0].contiguous(memory_format=torch.channels_last)), batch[1])
 
 
@@ -546,7 +562,8 @@ def validate(model: DepthNet, val: tuple[torch.Tensor, ...], device) -> dict:
 def _data_source(cfg: TrainPriorConfig, split: str, seed: int):
     """The dataset of a folder-based mode, for one split."""
     if cfg.data == "video":
-        return VideoTriplets(cfg.data_dir, seed, cfg.width, cfg.height, split, cfg.poses_from, cfg.hfov)
+        return VideoTriplets(cfg.data_dir, seed, cfg.width, cfg.height, split, cfg.poses_from, cfg.hfov,
+                             cfg.frame_gap)
     return (RgbdViews if cfg.data == "rgbd" else StereoPairs)(cfg.data_dir, seed, cfg.width, cfg.height, split)
 
 
@@ -604,12 +621,13 @@ def _weights_metadata(cfg: TrainPriorConfig, model: DepthNet, step: int, validat
     return {"architecture": type(model).__name__, "prior": cfg.prior, "parameters": sum(p.numel() for p in model.parameters()),
             "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""),
             "steps": step, "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
-            **({"poses_from": cfg.poses_from} if cfg.data == "video" else {}),
+            **({"poses_from": cfg.poses_from, "frame_gap": cfg.frame_gap, "keep_prior": cfg.keep_prior}
+               if cfg.data == "video" else {}),
             "validation": validation, "history": history, "date": time.strftime("%Y-%m-%d")}
 
 
 def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, history: list, check,
-                 log, bar, ckpt_path: Path, device) -> None:
+                 log, bar, ckpt_path: Path, device, anchor: DepthNet | None) -> None:
     """Optimiser steps ``start .. cfg.steps``: validate every ``val_every``, checkpoint every
     ``checkpoint_every``; the weights with the lowest held-out sequence AbsRel so far go to
     ``OUT/best.safetensors`` (synthetic data)."""
@@ -632,7 +650,7 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
     for step in range(start, cfg.steps):
         for g in opt.param_groups:
             g["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
-        loss = batch_loss(cfg.data, nets["model"], source.batch(), device, nets.get("pose_net"))
+        loss = batch_loss(cfg.data, nets["model"], source.batch(), device, nets.get("pose_net"), anchor, cfg.keep_prior)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_([p for m in nets.values() for p in m.parameters()], 1.0)
@@ -661,6 +679,10 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     nets = {"model": model}
     if cfg.data == "video" and cfg.poses_from == "network":
         nets["pose_net"] = PoseNet().to(device)
+    anchor = None
+    if cfg.keep_prior > 0:
+        anchor = build_prior(cfg.prior).to(device, memory_format=torch.channels_last).eval().requires_grad_(False)
+        load_into(anchor, cfg.init)
     opt = torch.optim.Adam([p for m in nets.values() for p in m.parameters()], lr=cfg.lr)
     start, history = 0, []
     if resume and ckpt_path.is_file():
@@ -685,7 +707,7 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     try:
         for m in nets.values():
             m.train()
-        _train_steps(cfg, nets, opt, source, start, history, check, log, bar, ckpt_path, device)
+        _train_steps(cfg, nets, opt, source, start, history, check, log, bar, ckpt_path, device, anchor)
     finally:
         source.close()
     bar.close()

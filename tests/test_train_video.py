@@ -82,3 +82,40 @@ def test_train_prior_on_video_resumes_and_writes_weights(room_clip, tmp_path):
     final = train_prior(cfg, resume=True, progress=False)
     assert np.isfinite(final["video_loss"])
     assert (tmp_path / "run" / "weights.safetensors").is_file()
+
+
+def test_frame_gap_spaces_the_triplets(room_clip):
+    wide = VideoTriplets(room_clip.root, 0, 128, 64, poses_from="sfm", gap=3)
+    assert len(wide.items) == 12  # 14 centres (3 .. 16), 2 held out
+    frames, _, poses = wide.batch(1, augment=False)
+    c, t = wide.items[0]
+    clip = wide.clips[c]
+    expected = [torch.from_numpy(clip["frames"][k]).permute(2, 0, 1).float() / 255 for k in (t - 3, t, t + 3)]
+    assert torch.allclose(frames[0], torch.stack(expected))
+    assert torch.allclose(poses[0], torch.from_numpy(clip["poses"][[t - 3, t, t + 3]]))
+
+
+def test_keep_prior_term_is_zero_at_the_start_and_pulls_back_later(room_clip):
+    torch.manual_seed(0)
+    batch = VideoTriplets(room_clip.root, 0, 128, 64, poses_from="sfm").batch(2, augment=False)
+    model = PyDNet().eval()
+    anchor = PyDNet().eval().requires_grad_(False)
+    anchor.load_state_dict(model.state_dict())
+
+    def loss(weight):
+        torch.manual_seed(1)
+        return batch_loss("video", model, batch, "cpu", anchor=anchor, keep_weight=weight).item()
+
+    assert loss(10.0) == pytest.approx(loss(0.0), abs=1e-5)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    assert loss(10.0) > loss(0.0) + 1e-4
+
+
+@pytest.mark.parametrize("changes", [{"keep_prior": 0.1}, {"keep_prior": -1.0, "init": "w.safetensors"},
+                                     {"frame_gap": 0}])
+def test_video_options_are_checked(tmp_path, changes):
+    cfg = TrainPriorConfig(data="video", data_dir=tmp_path, out=tmp_path / "run", **changes)
+    with pytest.raises(CvdError):
+        cfg.validate()

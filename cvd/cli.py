@@ -59,7 +59,8 @@ def _cmd_train_prior(args) -> int:
     cfg = TrainPriorConfig(prior=args.prior, data=args.data, data_dir=args.data_dir, out=args.out, steps=args.steps,
                            batch_size=args.batch_size, lr=args.lr, width=w, height=h, val_every=args.val_every,
                            seed=args.seed, threads=args.threads, poses_from=args.poses_from, hfov=args.hfov,
-                           frame_gap=args.frame_gap, keep_prior=args.keep_prior, data_workers=args.data_workers, device=args.device, init=args.weights,
+                           frame_gap=args.frame_gap, keep_prior=args.keep_prior,
+                           pose_warmup=args.pose_warmup, data_workers=args.data_workers, device=args.device, init=args.weights,
                            command="cvd " + " ".join(sys.argv[1:]))
     final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
     print(f"weights: {cfg.out / 'weights.safetensors'}  {format_validation(final)}")
@@ -298,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--data video with --weights: add W x the supervised loss towards the starting weights' "
                         "depth (a frozen copy), so that what the video leaves unconstrained -- far, textureless "
                         "or static regions -- stays near the prior (default: 0)")
+    p.add_argument("--pose-warmup", type=int, default=100, metavar="N",
+                   help="--data video with the pose network: the depth network stays frozen for the first N "
+                        "steps while the fresh pose network learns the motion (default: 100)")
     p.add_argument("--out", type=Path, default=Path("runs/prior"), help="run folder (default: runs/prior)")
     p.add_argument("--steps", type=int, default=4000, help="optimiser steps (default: 4000)")
     p.add_argument("--batch-size", type=int, default=8, help="images per step (default: 8)")

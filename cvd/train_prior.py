@@ -81,6 +81,7 @@ class TrainPriorConfig:
     hfov: float = 60.0
     frame_gap: int = 1
     keep_prior: float = 0.0
+    pose_warmup: int = 100
     data_workers: int = 1
     device: str = "auto"
     init: Path | None = None
@@ -90,8 +91,8 @@ class TrainPriorConfig:
         if self.width % 64 or self.height % 64:
             raise CvdError(f"training size {self.width}x{self.height} must be a multiple of 64 on both sides",
                            hint="use e.g. --size 320x192")
-        if self.steps < 1 or self.batch_size < 1 or self.frame_gap < 1:
-            raise CvdError("--steps, --batch-size and --frame-gap must be positive")
+        if self.steps < 1 or self.batch_size < 1 or self.frame_gap < 1 or self.pose_warmup < 0:
+            raise CvdError("--steps, --batch-size and --frame-gap must be positive, --pose-warmup not negative")
         if self.data not in DATA_MODES:
             raise CvdError(f"unknown --data {self.data!r}", hint=f"use one of {', '.join(DATA_MODES)}")
         if self.poses_from not in POSE_SOURCES:
@@ -621,8 +622,8 @@ def _weights_metadata(cfg: TrainPriorConfig, model: DepthNet, step: int, validat
     return {"architecture": type(model).__name__, "prior": cfg.prior, "parameters": sum(p.numel() for p in model.parameters()),
             "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""),
             "steps": step, "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
-            **({"poses_from": cfg.poses_from, "frame_gap": cfg.frame_gap, "keep_prior": cfg.keep_prior}
-               if cfg.data == "video" else {}),
+            **({"poses_from": cfg.poses_from, "frame_gap": cfg.frame_gap, "keep_prior": cfg.keep_prior,
+                "pose_warmup": cfg.pose_warmup} if cfg.data == "video" else {}),
             "validation": validation, "history": history, "date": time.strftime("%Y-%m-%d")}
 
 
@@ -648,8 +649,9 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
     if start == 0:
         record(0, None)  # the starting point of the validation curve
     for step in range(start, cfg.steps):
+        depth_frozen = "pose_net" in nets and step < cfg.pose_warmup  # a fresh pose net first learns from the prior
         for g in opt.param_groups:
-            g["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
+            g["lr"] = 0.0 if depth_frozen and g["net"] == "model" else cfg.lr * _lr_factor(step, cfg.steps)
         loss = batch_loss(cfg.data, nets["model"], source.batch(), device, nets.get("pose_net"), anchor, cfg.keep_prior)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -683,7 +685,7 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     if cfg.keep_prior > 0:
         anchor = build_prior(cfg.prior).to(device, memory_format=torch.channels_last).eval().requires_grad_(False)
         load_into(anchor, cfg.init)
-    opt = torch.optim.Adam([p for m in nets.values() for p in m.parameters()], lr=cfg.lr)
+    opt = torch.optim.Adam([{"params": list(m.parameters()), "net": k} for k, m in nets.items()], lr=cfg.lr)
     start, history = 0, []
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)

@@ -12,6 +12,7 @@ from cvd.losses import monocular_video_losses
 from cvd.models.base import depth_to_disparity
 from cvd.models.posenet import PoseNet
 from cvd.models.pydnet import PyDNet
+from cvd.models.weights import read_weights, save_weights
 from cvd.train_prior import TrainPriorConfig, VideoTriplets, batch_loss, train_prior
 from tests.helpers import adam_losses, write_video
 
@@ -114,8 +115,24 @@ def test_keep_prior_term_is_zero_at_the_start_and_pulls_back_later(room_clip):
 
 
 @pytest.mark.parametrize("changes", [{"keep_prior": 0.1}, {"keep_prior": -1.0, "init": "w.safetensors"},
-                                     {"frame_gap": 0}])
+                                     {"frame_gap": 0}, {"pose_warmup": -1}])
 def test_video_options_are_checked(tmp_path, changes):
     cfg = TrainPriorConfig(data="video", data_dir=tmp_path, out=tmp_path / "run", **changes)
     with pytest.raises(CvdError):
         cfg.validate()
+
+
+def test_pose_warmup_keeps_the_depth_network_frozen(room_clip, tmp_path):
+    torch.manual_seed(0)
+    save_weights(PyDNet(), tmp_path / "start.safetensors", {"architecture": "PyDNet"})
+    start, _ = read_weights(tmp_path / "start.safetensors")
+
+    def trained(warmup):
+        out = tmp_path / f"warmup{warmup}"
+        train_prior(TrainPriorConfig(data="video", data_dir=room_clip.root, out=out, steps=2, batch_size=2, width=128,
+                                     height=64, val_every=2, threads=1, data_workers=0, pose_warmup=warmup,
+                                     init=tmp_path / "start.safetensors"), progress=False)
+        return read_weights(out / "weights.safetensors")[0]
+
+    assert all(torch.equal(start[k], w) for k, w in trained(2).items())
+    assert not all(torch.equal(start[k], w) for k, w in trained(0).items())

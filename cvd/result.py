@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -223,3 +223,17 @@ class ResultFolder:
 
     def read_frame(self, name: str) -> np.ndarray:
         return read_image(self.frames_dir / f"{name}.png")
+
+
+def copy_frames(src: ResultFolder, dst: Path, start: int, stop: int) -> ResultFolder:
+    """Frames ``[start, stop)`` of a result folder -- images, depth, cameras -- as a new complete
+    folder, renamed and re-indexed from 0 (e.g. to hold out the end of a clip)."""
+    cams = src.read_cameras()
+    out, kept = ResultFolder(dst), []
+    for k, f in enumerate(cams.frames[start:stop]):
+        out.write_frame(frame_name(k), src.read_frame(f.name))
+        out.write_depth(frame_name(k), src.read_depth(f.name))
+        kept.append(replace(f, name=frame_name(k), source_index=k))
+    out.write_cameras(Cameras(cams.width, cams.height, cams.units, kept))
+    out.write_report({"status": "complete", "command": "copy_frames", "source": str(src.root), "frames": [start, stop]})
+    return out

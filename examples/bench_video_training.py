@@ -17,9 +17,7 @@ initialised PyD-Net instead (seed 0), to show what self-supervision alone learns
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -30,7 +28,7 @@ import torch
 from cvd.metrics import evaluate
 from cvd.models import build_prior
 from cvd.models.weights import DEFAULT_WEIGHTS, save_weights
-from cvd.result import Cameras, ResultFolder, frame_name
+from cvd.result import ResultFolder, copy_frames
 
 KINDS = ("room", "orbit", "street")
 HELD_OUT = [("room", 811), ("orbit", 812), ("street", 813)]
@@ -45,21 +43,6 @@ def render(folder: Path, scene: str, seed: int, frames: int) -> Path:
         cvd("synth", folder, "--scene", scene, "--frames", frames, "--size", "320x180", "--seed", seed,
             "--overwrite", "--quiet")
     return folder
-
-
-def split_clip(src: Path, first: Path, rest: Path, n: int) -> None:
-    """Copy frames [0, n) of a rendered clip to ``first`` and the others to ``rest``, each numbered from 0."""
-    clip = ResultFolder(src)
-    cams = clip.read_cameras()
-    for out, frames in ((first, cams.frames[:n]), (rest, cams.frames[n:])):
-        part = ResultFolder(out)
-        kept = []
-        for k, f in enumerate(frames):
-            part.write_frame(frame_name(k), clip.read_frame(f.name))
-            part.write_depth(frame_name(k), clip.read_depth(f.name))
-            kept.append(dataclasses.replace(f, name=frame_name(k), source_index=k))
-        part.write_cameras(Cameras(cams.width, cams.height, cams.units, kept))
-        part.write_report({"status": "complete", "command": "split", "source": str(src)})
 
 
 def held_out_scores(weights: Path, clips: list[Path], out: Path) -> list[dict]:
@@ -99,8 +82,10 @@ def main():
         for k, scene in enumerate(KINDS):
             name = f"{scene}_{801 + 3 * i + k}"
             if not ResultFolder(args.out / "later_frames" / name).is_complete():
-                full = render(args.out / "rendered" / name, scene, 801 + 3 * i + k, args.frames)
-                split_clip(full, train_dir / name, args.out / "later_frames" / name, round(args.train_share * args.frames))
+                full = ResultFolder(render(args.out / "rendered" / name, scene, 801 + 3 * i + k, args.frames))
+                n = round(args.train_share * args.frames)
+                copy_frames(full, train_dir / name, 0, n)
+                copy_frames(full, args.out / "later_frames" / name, n, args.frames)
             later.append(args.out / "later_frames" / name)
     held = later + [render(args.out / "held_out" / f"{scene}_{seed}", scene, seed, args.frames) for scene, seed in HELD_OUT]
     results = {"start": args.start, "before": held_out_scores(start, held, args.out / "pred_before")}
@@ -109,7 +94,7 @@ def main():
         if not (run / "weights.safetensors").is_file():
             cvd("train-prior", "--data", "video", train_dir, "--poses-from", poses, "--weights", start,
                 "--steps", args.steps, "--lr", args.lr, "--frame-gap", args.frame_gap,
-                *(["--keep-prior", args.keep_prior] if args.keep_prior else []), "--batch-size", 4, "--size", "320x192", "--val-every", 50,
+                "--keep-prior", args.keep_prior, "--batch-size", 4, "--size", "320x192", "--val-every", 50,
                 "--out", run, "--quiet", "--resume")
         log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
         results[poses] = held_out_scores(run / "weights.safetensors", held, args.out / f"pred_{poses}")

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from cvd.metrics import evaluate, pose_metrics, umeyama
+from cvd.result import copy_frames
 from cvd.synth.camera import rotation
 from tests.conftest import copy_result
 
@@ -66,3 +67,13 @@ def test_pose_metrics_invariant_to_similarity_and_sensitive_to_noise(room_clip, 
     m = pose_metrics(noisy, gt)
     assert m["ate_percent"] > 1.0
     assert m["rotation_error_deg_mean"] > 0.3
+
+
+def test_copied_frames_are_renumbered_and_match_their_source(room_clip, tmp_path):
+    part = copy_frames(room_clip, tmp_path / "part", 12, 20)
+    cams, src = part.read_cameras(), room_clip.read_cameras()
+    assert part.is_complete() and [f.source_index for f in cams.frames] == list(range(8))
+    assert np.array_equal(part.read_depth(cams.frames[0].name), room_clip.read_depth(src.frames[12].name))
+    assert np.allclose(cams.frames[-1].cam_from_world, src.frames[19].cam_from_world)
+    whole = copy_frames(room_clip, tmp_path / "whole", 0, len(src.frames))
+    assert evaluate(whole.root, room_clip.root)["depth"]["sequence"]["abs_rel"] < 1e-6

@@ -1,5 +1,6 @@
 """Self-supervised training on monocular video (``cvd train-prior --data video``)."""
 
+import json
 import shutil
 
 import numpy as np
@@ -9,10 +10,14 @@ import torch
 from cvd.errors import CvdError
 from cvd.geometry import relative_pose
 from cvd.losses import monocular_video_losses
+from cvd.metrics import depth_metrics
 from cvd.models.base import depth_to_disparity
 from cvd.models.posenet import PoseNet
 from cvd.models.pydnet import PyDNet
-from cvd.models.weights import read_weights, save_weights
+from cvd.models.weights import DEFAULT_WEIGHTS, read_weights, save_weights
+from cvd.prior import load_prior, predict_depth
+from cvd.result import copy_frames
+from cvd.synth import SynthConfig, render_clip
 from cvd.train_prior import TrainPriorConfig, VideoTriplets, batch_loss, train_prior
 from tests.helpers import adam_losses, write_video
 
@@ -136,3 +141,27 @@ def test_pose_warmup_keeps_the_depth_network_frozen(room_clip, tmp_path):
 
     assert all(torch.equal(start[k], w) for k, w in trained(2).items())
     assert not all(torch.equal(start[k], w) for k, w in trained(0).items())
+
+
+def test_adapting_to_a_clip_improves_depth_on_its_later_frames(tmp_path):
+    """The shipped prior, self-supervised with the clip's poses on its first 20 frames, predicts
+    the 10 frames after them better (one scale per sequence, as ``cvd eval``)."""
+    clip = render_clip(SynthConfig(scene="room", frames=30, width=192, height=128, seed=11), tmp_path / "gt",
+                       progress=False)
+    copy_frames(clip, tmp_path / "data" / "first", 0, 20)
+    later = copy_frames(clip, tmp_path / "later", 20, 30)
+    names = later.read_cameras().names
+    truth = [later.read_depth(n) for n in names]
+
+    def abs_rel(weights):
+        model, _ = load_prior(weights)
+        return depth_metrics(predict_depth(model, [later.read_frame(n) for n in names]), truth)["sequence"]["abs_rel"]
+
+    cfg = TrainPriorConfig(data="video", data_dir=tmp_path / "data", out=tmp_path / "run", steps=40, batch_size=4,
+                           lr=2e-4, width=192, height=128, val_every=20, poses_from="sfm", frame_gap=2,
+                           keep_prior=0.1, init=DEFAULT_WEIGHTS, data_workers=0)
+    log = train_prior(cfg, progress=False)
+    history = [json.loads(line)["video_loss"] for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert history[-1] < 0.9 * history[0] and log["video_loss"] == history[-1]
+    before, after = abs_rel(DEFAULT_WEIGHTS), abs_rel(tmp_path / "run" / "weights.safetensors")
+    assert after < 0.95 * before, (before, after)

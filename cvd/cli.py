@@ -296,9 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--data video: each target frame t is supervised by frames t-N and t+N; a wider gap "
                         "gives more parallax on slow footage (default: 1)")
     p.add_argument("--keep-prior", type=float, default=0.0, metavar="W",
-                   help="--data video with --weights: add W x the supervised loss towards the starting weights' "
-                        "depth (a frozen copy), so that what the video leaves unconstrained -- far, textureless "
-                        "or static regions -- stays near the prior (default: 0)")
+                   help="--data video with --weights: add W x a scale-invariant loss towards the starting "
+                        "weights' depth (a frozen copy), so that what the video leaves unconstrained -- far, "
+                        "textureless or static regions -- stays near the prior; 0.1 is measured in "
+                        "docs/model_card.md (default: 0)")
     p.add_argument("--pose-warmup", type=int, default=100, metavar="N",
                    help="--data video with the pose network: the depth network stays frozen for the first N "
                         "steps while the fresh pose network learns the motion (default: 100)")

@@ -231,8 +231,8 @@ class VideoTriplets(_FolderSource):
     ``cameras.json``, e.g. the output of ``cvd batch``). Frames are kept in memory at the training
     size, at most ``MAX_CLIP_FRAMES`` per clip. K comes from a result folder's cameras, else from
     ``hfov``. A wider ``gap`` gives more parallax per triplet. With ``poses_from="sfm"`` only result
-    folders count, triplets need three registered frames, and the poses' translation is divided by the clip's median depth so that it matches the
-    network's units. The last ``HELD_OUT`` share of each clip's triplets is the validation split."""
+    folders count, triplets need three registered frames, and the poses' translation is divided by
+    the clip's median depth so that it matches the network's units. The last ``HELD_OUT`` share of each clip's triplets is the validation split."""
 
     def __init__(self, root: Path, seed: int, width: int, height: int, split: str = "train",
                  poses_from: str = "network", hfov: float = 60.0, gap: int = 1):

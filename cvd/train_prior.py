@@ -246,9 +246,10 @@ class VideoTriplets(_FolderSource):
                 triplets += [(len(self.clips), t) for t in held_out_split(centre, split)]
                 self.clips.append(clip)
         if len(triplets) < 1:
-            raise CvdError(f"{root} holds no clip with 3 consecutive usable frames",
+            raise CvdError(f"{root} holds no clip with usable frames t-{gap}, t, t+{gap}",
                            hint="expected videos, image folders or cvd result folders"
-                                + (" (registered frames, from cvd process)" if poses_from == "sfm" else ""))
+                                + (" (registered frames, from cvd process)" if poses_from == "sfm" else "")
+                                + (", or a smaller --frame-gap" if gap > 1 else ""))
         super().__init__(triplets, seed, width, height)
         self.gap = gap
         self.flip = poses_from == "network"  # a mirrored clip needs mirrored SfM poses; the pose network learns them

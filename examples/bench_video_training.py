@@ -9,9 +9,9 @@ only -- with the pose network and/or with the clips' exact poses (what ``cvd pro
 give, ``--poses-from sfm``). It scores the per-frame prior before and after (AbsRel and delta1
 with one scale per sequence, as ``cvd eval``) on two held-out sets: the rest of each clip (later
 views of the footage it adapted to: the use of the mode) and new clips of the same kinds (seeds
-811-813: other scenes). Prints the table and the
-held-out photometric loss at every validation. ``--start untrained`` starts from a randomly
-initialised PyD-Net instead (seed 0), to show what self-supervision alone learns.
+811-813: other scenes). Prints the table and the held-out photometric loss at every validation.
+``--start untrained`` starts from a randomly initialised PyD-Net instead (seed 0), to show what
+self-supervision alone learns.
 """
 
 from __future__ import annotations
@@ -80,9 +80,10 @@ def main():
     train_dir, later = args.out / "train_clips", []
     for i in range(args.clips_per_kind):
         for k, scene in enumerate(KINDS):
-            name = f"{scene}_{801 + 3 * i + k}"
+            seed = 801 + 3 * i + k
+            name = f"{scene}_{seed}"
             if not ResultFolder(args.out / "later_frames" / name).is_complete():
-                full = ResultFolder(render(args.out / "rendered" / name, scene, 801 + 3 * i + k, args.frames))
+                full = ResultFolder(render(args.out / "rendered" / name, scene, seed, args.frames))
                 n = round(args.train_share * args.frames)
                 copy_frames(full, train_dir / name, 0, n)
                 copy_frames(full, args.out / "later_frames" / name, n, args.frames)

@@ -60,7 +60,7 @@ def _cmd_train_prior(args) -> int:
                            batch_size=args.batch_size, lr=args.lr, width=w, height=h, val_every=args.val_every,
                            seed=args.seed, threads=args.threads, poses_from=args.poses_from, hfov=args.hfov,
                            frame_gap=args.frame_gap, keep_prior=args.keep_prior,
-                           pose_warmup=args.pose_warmup, data_workers=args.data_workers, device=args.device, init=args.weights,
+                           pose_warmup=args.pose_warmup, abs_rel_weight=args.abs_rel_weight, data_workers=args.data_workers, device=args.device, init=args.weights,
                            command="cvd " + " ".join(sys.argv[1:]))
     final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
     print(f"weights: {cfg.out / 'weights.safetensors'}  {format_validation(final)}")
@@ -303,6 +303,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-warmup", type=int, default=100, metavar="N",
                    help="--data video with the pose network: the depth network stays frozen for the first N "
                         "steps while the fresh pose network learns the motion (default: 100)")
+    p.add_argument("--abs-rel-weight", type=float, default=0.0, metavar="W",
+                   help="--data synthetic|rgbd: add W x the AbsRel of each image's median-aligned depth to the "
+                        "log-depth loss; unlike the log loss it charges an over-estimate linearly, as the "
+                        "benchmark does (default: 0)")
     p.add_argument("--out", type=Path, default=Path("runs/prior"), help="run folder (default: runs/prior)")
     p.add_argument("--steps", type=int, default=4000, help="optimiser steps (default: 4000)")
     p.add_argument("--batch-size", type=int, default=8, help="images per step (default: 8)")
@@ -310,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=_size, default=(320, 192), metavar="WxH",
                    help="training resolution, multiples of 64 (default: 320x192)")
     p.add_argument("--val-every", type=int, default=250,
-                   help="validate every N steps (default: 250); with --data synthetic on held-out views and on 3 "
+                   help="validate every N steps (default: 250); with --data synthetic on held-out views and on 9 "
                         "held-out rendered sequences (one scale per sequence, as the benchmark scores the prior), "
                         "keeping the weights with the lowest sequence AbsRel in OUT/best.safetensors")
     p.add_argument("--seed", type=int, default=0, help="seed of the data stream and initialisation (default: 0)")

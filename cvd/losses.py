@@ -23,6 +23,20 @@ def scale_invariant_log_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.T
     return (mean_sq - lam * mean**2).mean()
 
 
+def relative_l1_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """AbsRel, mean |s * pred - gt| / gt, with each image's scale s the median ratio gt / pred
+    (not differentiated), averaged over the batch. Unlike the log loss it grows linearly with an
+    over-estimate, so hedging an unsure region towards far depth costs what the metric charges.
+
+    Args:
+        pred, gt: (B, H, W) positive depths; mask: (B, H, W) bool.
+    """
+    ratio = gt / pred.clamp_min(1e-6)
+    scale = torch.stack([r[m].median() if m.any() else r.new_ones(()) for r, m in zip(ratio.detach(), mask)])
+    err = torch.where(mask, (pred * scale.view(-1, 1, 1) - gt).abs() / gt.clamp_min(1e-6), torch.zeros_like(pred))
+    return (err.flatten(1).sum(1) / mask.flatten(1).sum(1).clamp_min(1)).mean()
+
+
 def gradient_matching_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, scales: int = 4) -> torch.Tensor:
     """Multi-scale gradient matching of the log-depth difference (MiDaS-style).
 

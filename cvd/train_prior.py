@@ -31,8 +31,7 @@ from .errors import CvdError
 from .frames import IMAGE_SUFFIXES as FRAME_SUFFIXES, VIDEO_SUFFIXES, FrameSource, natural_key
 from .geometry import relative_pose, rescale_intrinsics
 from .losses import (STEREO_MAX_DISPARITY, downsample_depth, gradient_matching_loss, monocular_video_losses,
-                     scale_invariant_log_loss,
-                     stereo_losses)
+                     relative_l1_loss, scale_invariant_log_loss, stereo_losses)
 from .models import build_prior
 from .models.base import DepthNet, disparity_to_depth
 from .models.posenet import PoseNet
@@ -47,7 +46,8 @@ from .synth.scenes import SCENES, build_scene
 # training draws from [TRAIN_SEED_BASE, +1e8); validation uses VAL_SEED_BASE + k.
 TRAIN_SEED_BASE = 10_000_000
 VAL_SEED_BASE = 5_000_000
-VAL_SEQUENCE_SEED, VAL_SEQUENCE_FRAMES = 1000, 10  # held-out sequences: VAL_SEED_BASE + 1000 + k
+VAL_SEQUENCE_SEED, VAL_SEQUENCE_FRAMES = 1000, 10  # held-out sequence k: seed VAL_SEED_BASE + 1000 + k
+VAL_SEQUENCES = 9  # sequence k shows scene kind SCENES[k % 3]
 SCENE_WEIGHTS = (0.4, 0.3, 0.3)
 DATA_MODES = ("synthetic", "rgbd", "stereo", "video")
 POSE_SOURCES = ("network", "sfm")
@@ -82,6 +82,7 @@ class TrainPriorConfig:
     frame_gap: int = 1
     keep_prior: float = 0.0
     pose_warmup: int = 100
+    abs_rel_weight: float = 0.0
     data_workers: int = 1
     device: str = "auto"
     init: Path | None = None
@@ -99,6 +100,8 @@ class TrainPriorConfig:
             raise CvdError(f"unknown --poses-from {self.poses_from!r}", hint=f"use one of {', '.join(POSE_SOURCES)}")
         if self.keep_prior < 0 or (self.keep_prior > 0 and (self.data != "video" or self.init is None)):
             raise CvdError("--keep-prior takes a weight >= 0 and needs --data video and --weights (the prior to keep)")
+        if self.abs_rel_weight < 0 or (self.abs_rel_weight > 0 and self.data not in ("synthetic", "rgbd")):
+            raise CvdError("--abs-rel-weight takes a weight >= 0 and needs depth labels (--data synthetic or rgbd)")
         if self.data != "synthetic" and self.data_dir is None:
             raise CvdError(f"--data {self.data} needs a folder", hint=f"cvd train-prior --data {self.data} DIR ...")
 
@@ -425,8 +428,10 @@ class InProcess:
         pass
 
 
-def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor, lam: float = 0.85) -> torch.Tensor:
-    """Scale-invariant log loss + gradient matching at every output scale.
+def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor, lam: float = 0.85,
+                    abs_rel_weight: float = 0.0) -> torch.Tensor:
+    """Scale-invariant log loss + gradient matching (+ ``abs_rel_weight`` x the median-aligned
+    AbsRel, :func:`relative_l1_loss`) at every output scale.
 
     Depth is normalised by each image's median, so the network learns a median
     depth of about 1 unit (``lam`` < 1; with ``lam = 1`` the loss ignores scale
@@ -440,8 +445,10 @@ def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor, lam: float
     for level, disp in enumerate(outputs):
         d = disparity_to_depth(F.interpolate(disp, size=size, mode="bilinear", align_corners=False))[:, 0]
         w = 0.5**level
-        total = total + w * (scale_invariant_log_loss(d, gt, mask, lam)
-                             + GRADIENT_WEIGHT * gradient_matching_loss(d, gt, mask))
+        term = scale_invariant_log_loss(d, gt, mask, lam) + GRADIENT_WEIGHT * gradient_matching_loss(d, gt, mask)
+        if abs_rel_weight:
+            term = term + abs_rel_weight * relative_l1_loss(d, gt, mask)
+        total = total + w * term
     return total
 
 
@@ -480,14 +487,17 @@ def video_loss(model: DepthNet, pose_net: PoseNet | None, frames: torch.Tensor, 
 
 
 def batch_loss(data: str, model: DepthNet, batch: tuple[torch.Tensor, ...], device,
-               pose_net: PoseNet | None = None, anchor: DepthNet | None = None, keep_weight: float = 0.0) -> torch.Tensor:
-    """The training loss of one batch for a data mode (``anchor``, ``keep_weight``: see :func:`video_loss`)."""
+               pose_net: PoseNet | None = None, anchor: DepthNet | None = None, keep_weight: float = 0.0,
+               abs_rel_weight: float = 0.0) -> torch.Tensor:
+    """The training loss of one batch for a data mode (``anchor``, ``keep_weight``: see :func:`video_loss`;
+    ``abs_rel_weight``: see :func:`supervised_loss`)."""
     batch = [t.to(device) for t in batch]
     if data == "stereo":
         return stereo_loss(model, *batch)
     if data == "video":
         return video_loss(model, pose_net, *batch, anchor=anchor, keep_weight=keep_weight)
-    return supervised_loss(model(batch[0].contiguous(memory_format=torch.channels_last)), batch[1])
+    return supervised_loss(model(batch[0].contiguous(memory_format=torch.channels_last)), batch[1],
+                           abs_rel_weight=abs_rel_weight)
 
 
 @torch.no_grad()
@@ -505,12 +515,13 @@ def validate_self_supervised(data: str, model: DepthNet, batch: tuple[torch.Tens
     return {f"{data}_loss": float(np.mean(losses))}
 
 
-def render_sequences(width: int, height: int, frames: int = VAL_SEQUENCE_FRAMES) -> tuple[torch.Tensor, ...]:
-    """Held-out clips as the benchmark renders them, one per scene kind, along each scene's
+def render_sequences(width: int, height: int, frames: int = VAL_SEQUENCE_FRAMES,
+                     count: int = VAL_SEQUENCES) -> tuple[torch.Tensor, ...]:
+    """Held-out clips as the benchmark renders them, the scene kinds in turn, along each scene's
     path: (M, 3, H, W) images, (M, H, W) depths and (M,) clip index."""
     images, depths, clip = [], [], []
-    for k, kind in enumerate(SCENES):
-        scene = build_scene(kind, VAL_SEED_BASE + VAL_SEQUENCE_SEED + k, texture_size=256)
+    for k in range(count):
+        scene = build_scene(SCENES[k % len(SCENES)], VAL_SEED_BASE + VAL_SEQUENCE_SEED + k, texture_size=256)
         renderer = Renderer(scene, threads=1)
         K = intrinsics_from_fov(width, height, 62.0)
         for t in np.linspace(0, 1, frames):
@@ -556,7 +567,9 @@ def validate(model: DepthNet, val: tuple[torch.Tensor, ...], device) -> dict:
         numbers.update({"sequence_abs_rel": float(np.mean([s["abs_rel"] for s, _ in scores])),
                         "sequence_delta1": float(np.mean([s["delta1"] for s, _ in scores])),
                         "sequence_constant_abs_rel": float(np.mean([c["abs_rel"] for _, c in scores])),
-                        "sequence_abs_rel_by_kind": {kind: s["abs_rel"] for kind, (s, _) in zip(SCENES, scores)}})
+                        "sequence_abs_rel_by_kind": {
+                            kind: float(np.mean([s["abs_rel"] for s, _ in scores[i::len(SCENES)]]))
+                            for i, kind in enumerate(SCENES)}})
     model.train()
     return numbers
 
@@ -623,6 +636,7 @@ def _weights_metadata(cfg: TrainPriorConfig, model: DepthNet, step: int, validat
     return {"architecture": type(model).__name__, "prior": cfg.prior, "parameters": sum(p.numel() for p in model.parameters()),
             "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""),
             "steps": step, "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
+            **({"abs_rel_weight": cfg.abs_rel_weight} if cfg.data in ("synthetic", "rgbd") else {}),
             **({"poses_from": cfg.poses_from, "frame_gap": cfg.frame_gap, "keep_prior": cfg.keep_prior,
                 "pose_warmup": cfg.pose_warmup} if cfg.data == "video" else {}),
             "validation": validation, "history": history, "date": time.strftime("%Y-%m-%d")}
@@ -653,7 +667,8 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
         depth_frozen = "pose_net" in nets and step < cfg.pose_warmup  # a fresh pose net first learns from the prior
         for g in opt.param_groups:
             g["lr"] = 0.0 if depth_frozen and g["net"] == "model" else cfg.lr * _lr_factor(step, cfg.steps)
-        loss = batch_loss(cfg.data, nets["model"], source.batch(), device, nets.get("pose_net"), anchor, cfg.keep_prior)
+        loss = batch_loss(cfg.data, nets["model"], source.batch(), device, nets.get("pose_net"), anchor, cfg.keep_prior,
+                          cfg.abs_rel_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_([p for m in nets.values() for p in m.parameters()], 1.0)

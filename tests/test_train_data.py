@@ -3,9 +3,11 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
-from cvd.losses import stereo_losses, warp_horizontal
+from cvd.errors import CvdError
+from cvd.losses import relative_l1_loss, stereo_losses, warp_horizontal
 from cvd.models.pydnet import PyDNet
 from cvd.models.weights import read_weights
 from cvd.train_prior import (InProcess, Prefetch, RgbdViews, StereoPairs, SyntheticViews, TrainPriorConfig, batch_loss,
@@ -66,6 +68,27 @@ def test_synthetic_step_lowers_the_loss():
     assert last < first
 
 
+def test_relative_l1_loss_is_scale_free_and_charges_over_estimates_linearly():
+    gt = torch.tensor([[[1.0, 2.0, 4.0]]])
+    mask = torch.ones_like(gt, dtype=torch.bool)
+    assert relative_l1_loss(3 * gt, gt, mask).item() < 1e-6  # one scale per image is free
+    far = gt * torch.tensor([1.0, 1.0, 10.0])  # the median ratio stays 1: |40 - 4| / 4 = 9 on one pixel of three
+    assert abs(relative_l1_loss(far, gt, mask).item() - 3.0) < 1e-5
+    mask[0, 0, 2] = False  # masked pixels count neither in the error nor in the scale
+    assert relative_l1_loss(far, gt, mask).item() < 1e-6
+
+
+def test_abs_rel_term_adds_to_the_synthetic_loss_and_is_checked(tmp_path):
+    torch.manual_seed(0)
+    model = PyDNet().to(memory_format=torch.channels_last)
+    batch = SyntheticViews(seed=3, width=128, height=64, views_per_scene=4, pool=1).batch(2)
+    plain = batch_loss("synthetic", model, batch, "cpu").item()
+    assert batch_loss("synthetic", model, batch, "cpu", abs_rel_weight=0.5).item() > plain + 1e-3
+    for changes in ({"abs_rel_weight": -1.0}, {"abs_rel_weight": 0.5, "data": "stereo", "data_dir": tmp_path}):
+        with pytest.raises(CvdError):
+            TrainPriorConfig(**changes).validate()
+
+
 def test_train_prior_stereo_runs_resumes_and_writes_weights(tmp_path):
     root = render_stereo_drive(tmp_path / "kitti", pairs=3, width=128, height=64, seed=8)
     cfg = TrainPriorConfig(data="stereo", data_dir=root, out=tmp_path / "run", steps=2, batch_size=1, width=128,
@@ -101,14 +124,16 @@ class _Oracle(torch.nn.Module):
 
 
 def test_sequence_validation_needs_one_scale_per_sequence():
-    seq = render_sequences(64, 64, frames=4)
-    assert seq[0].shape == (12, 3, 64, 64) and seq[2].tolist() == [0] * 4 + [1] * 4 + [2] * 4
+    seq = render_sequences(64, 64, frames=4, count=6)  # room, orbit, street, room, orbit, street
+    assert seq[0].shape == (24, 3, 64, 64) and seq[2].tolist() == [k for k in range(6) for _ in range(4)]
     val = (seq[0][:2], seq[1][:2], *seq)
-    steady = validate(_Oracle(seq[0], seq[1], [2.0] * 12), val, "cpu")  # one wrong scale: nothing to see
+    steady = validate(_Oracle(seq[0], seq[1], [2.0] * 24), val, "cpu")  # one wrong scale: nothing to see
     assert steady["abs_rel"] < 1e-5 and steady["sequence_abs_rel"] < 1e-5 and steady["sequence_delta1"] == 1.0
-    flicker = validate(_Oracle(seq[0], seq[1], [1.0, 1.6] * 6), val, "cpu")  # right per image, not per sequence
-    assert flicker["abs_rel"] < 1e-5 and flicker["sequence_abs_rel"] > 0.15
-    assert set(flicker["sequence_abs_rel_by_kind"]) == {"room", "orbit", "street"}
+    flicker = validate(_Oracle(seq[0], seq[1], [1.0] * 12 + [1.0, 1.6] * 2 + [1.0] * 8), val, "cpu")  # 2nd room only
+    assert flicker["abs_rel"] < 1e-5 and flicker["sequence_abs_rel"] > 0.02
+    by_kind = flicker["sequence_abs_rel_by_kind"]
+    assert by_kind["orbit"] < 1e-5 and by_kind["street"] < 1e-5  # each kind is the mean over its sequences
+    assert abs(by_kind["room"] - 3 * flicker["sequence_abs_rel"]) < 1e-6
     assert 0.05 < flicker["sequence_constant_abs_rel"] < 2
 
 

@@ -705,9 +705,15 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     start, history = 0, []
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
-        for k, m in nets.items():
-            m.load_state_dict(ck[k])
-        opt.load_state_dict(ck["optimizer"])
+        try:
+            for k, m in nets.items():
+                m.load_state_dict(ck[k])
+            opt.load_state_dict(ck["optimizer"])
+        except (KeyError, RuntimeError, ValueError) as e:
+            raise CvdError(f"{ckpt_path} does not match this run's networks and optimiser "
+                           f"({type(e).__name__}: {str(e).splitlines()[0]})",
+                           hint=f"it was written by another version or options; start a new --out, passing "
+                                f"--weights {cfg.out / 'weights.safetensors'} if that file exists") from None
         start = int(ck["step"])
         stream.load_state(json.loads(ck["data"]))
         history = json.loads(ck["history"])

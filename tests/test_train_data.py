@@ -146,3 +146,9 @@ def test_synthetic_training_validates_on_sequences_and_keeps_the_best(tmp_path):
     best = min(log, key=lambda h: h["sequence_abs_rel"])
     meta = read_weights(tmp_path / "run" / "best.safetensors")[1]
     assert meta["steps"] == best["step"] and meta["validation"]["sequence_abs_rel"] == best["sequence_abs_rel"]
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    ckpt["optimizer"]["param_groups"].append(dict(ckpt["optimizer"]["param_groups"][0]))  # an older layout
+    torch.save(ckpt, tmp_path / "run" / "checkpoint.pt")
+    cfg.steps = 3
+    with pytest.raises(CvdError, match="does not match"):
+        train_prior(cfg, resume=True, progress=False)

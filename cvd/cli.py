@@ -60,7 +60,8 @@ def _cmd_train_prior(args) -> int:
                            batch_size=args.batch_size, lr=args.lr, width=w, height=h, val_every=args.val_every,
                            seed=args.seed, threads=args.threads, poses_from=args.poses_from, hfov=args.hfov,
                            frame_gap=args.frame_gap, keep_prior=args.keep_prior,
-                           pose_warmup=args.pose_warmup, abs_rel_weight=args.abs_rel_weight, data_workers=args.data_workers, device=args.device, init=args.weights,
+                           pose_warmup=args.pose_warmup, abs_rel_weight=args.abs_rel_weight, ema=args.ema,
+                           data_workers=args.data_workers, device=args.device, init=args.weights,
                            command="cvd " + " ".join(sys.argv[1:]))
     final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
     print(f"weights: {cfg.out / 'weights.safetensors'}  {format_validation(final)}")
@@ -307,6 +308,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--data synthetic|rgbd: add W x the AbsRel of each image's median-aligned depth to the "
                         "log-depth loss; unlike the log loss it charges an over-estimate linearly, as the "
                         "benchmark does (default: 0)")
+    p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                   help="keep an exponential moving average of the depth network's weights with this decay per "
+                        "step (0.998: about the last 500 steps); validation, best.safetensors and "
+                        "weights.safetensors use the average; a run resumed with --ema starts averaging there "
+                        "(default: 0, off)")
     p.add_argument("--out", type=Path, default=Path("runs/prior"), help="run folder (default: runs/prior)")
     p.add_argument("--steps", type=int, default=4000, help="optimiser steps (default: 4000)")
     p.add_argument("--batch-size", type=int, default=8, help="images per step (default: 8)")

@@ -10,6 +10,7 @@ to a folder of the user's own clips without labels (Monodepth2-style self-superv
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import multiprocessing
@@ -83,6 +84,7 @@ class TrainPriorConfig:
     keep_prior: float = 0.0
     pose_warmup: int = 100
     abs_rel_weight: float = 0.0
+    ema: float = 0.0
     data_workers: int = 1
     device: str = "auto"
     init: Path | None = None
@@ -100,6 +102,8 @@ class TrainPriorConfig:
             raise CvdError(f"unknown --poses-from {self.poses_from!r}", hint=f"use one of {', '.join(POSE_SOURCES)}")
         if self.keep_prior < 0 or (self.keep_prior > 0 and (self.data != "video" or self.init is None)):
             raise CvdError("--keep-prior takes a weight >= 0 and needs --data video and --weights (the prior to keep)")
+        if not 0 <= self.ema < 1:
+            raise CvdError(f"--ema takes a decay in [0, 1), got {self.ema}", hint="e.g. --ema 0.998 (about the last 500 steps)")
         if self.abs_rel_weight < 0 or (self.abs_rel_weight > 0 and self.data not in ("synthetic", "rgbd")):
             raise CvdError("--abs-rel-weight takes a weight >= 0 and needs depth labels (--data synthetic or rgbd)")
         if self.data != "synthetic" and self.data_dir is None:
@@ -428,6 +432,22 @@ class InProcess:
         pass
 
 
+class WeightAverage:
+    """An exponential moving average of a network's weights (``decay`` per step; buffers such as
+    BatchNorm statistics are copied). Averaging smooths the step-to-step noise of small batches."""
+
+    def __init__(self, model: DepthNet, decay: float):
+        self.decay = decay
+        self.model = copy.deepcopy(model).requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: DepthNet) -> None:
+        for a, p in zip(self.model.parameters(), model.parameters()):
+            a.lerp_(p, 1 - self.decay)
+        for a, b in zip(self.model.buffers(), model.buffers()):
+            a.copy_(b)
+
+
 def supervised_loss(outputs: list[torch.Tensor], depth: torch.Tensor, lam: float = 0.85,
                     abs_rel_weight: float = 0.0) -> torch.Tensor:
     """Scale-invariant log loss + gradient matching (+ ``abs_rel_weight`` x the median-aligned
@@ -636,6 +656,7 @@ def _weights_metadata(cfg: TrainPriorConfig, model: DepthNet, step: int, validat
     return {"architecture": type(model).__name__, "prior": cfg.prior, "parameters": sum(p.numel() for p in model.parameters()),
             "command": cfg.command or " ".join(sys.argv), "data": cfg.data, "data_dir": str(cfg.data_dir or ""),
             "steps": step, "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
+            "ema": cfg.ema,
             **({"abs_rel_weight": cfg.abs_rel_weight} if cfg.data in ("synthetic", "rgbd") else {}),
             **({"poses_from": cfg.poses_from, "frame_gap": cfg.frame_gap, "keep_prior": cfg.keep_prior,
                 "pose_warmup": cfg.pose_warmup} if cfg.data == "video" else {}),
@@ -643,10 +664,11 @@ def _weights_metadata(cfg: TrainPriorConfig, model: DepthNet, step: int, validat
 
 
 def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, history: list, check,
-                 log, bar, ckpt_path: Path, device, anchor: DepthNet | None) -> None:
+                 log, bar, ckpt_path: Path, device, anchor: DepthNet | None, average: WeightAverage | None) -> None:
     """Optimiser steps ``start .. cfg.steps``: validate every ``val_every``, checkpoint every
     ``checkpoint_every``; the weights with the lowest held-out sequence AbsRel so far go to
-    ``OUT/best.safetensors`` (synthetic data)."""
+    ``OUT/best.safetensors`` (synthetic data). With ``average``, its weights are the ones validated and saved."""
+    shown = average.model if average else nets["model"]
     t0 = time.time()
     running = None
 
@@ -658,8 +680,7 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
         log.flush()
         bar.write(f"step {step}: loss {loss if loss is not None else float('nan'):.4f} {format_validation(numbers)}")
         if numbers.get("sequence_abs_rel", float("inf")) < best:
-            save_weights(nets["model"], cfg.out / "best.safetensors",
-                         _weights_metadata(cfg, nets["model"], step, numbers, history))
+            save_weights(shown, cfg.out / "best.safetensors", _weights_metadata(cfg, shown, step, numbers, history))
 
     if start == 0:
         record(0, None)  # the starting point of the validation curve
@@ -673,6 +694,8 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
         loss.backward()
         torch.nn.utils.clip_grad_norm_([p for m in nets.values() for p in m.parameters()], 1.0)
         opt.step()
+        if average:
+            average.update(nets["model"])
         running = loss.item() if running is None else 0.95 * running + 0.05 * loss.item()
         bar.set_postfix(loss=f"{running:.4f}")
         bar.update(1)
@@ -680,7 +703,8 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
         if done % cfg.val_every == 0 or done == cfg.steps:
             record(done, running)
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            _save_checkpoint(ckpt_path, nets, opt, done, source.state, history)
+            _save_checkpoint(ckpt_path, {**nets, **({"ema": average.model} if average else {})}, opt, done,
+                             source.state, history)
 
 
 def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = True) -> dict:
@@ -702,7 +726,7 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
         anchor = build_prior(cfg.prior).to(device, memory_format=torch.channels_last).eval().requires_grad_(False)
         load_into(anchor, cfg.init)
     opt = torch.optim.Adam([{"params": list(m.parameters()), "net": k} for k, m in nets.items()], lr=cfg.lr)
-    start, history = 0, []
+    start, history, average_state = 0, [], None
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
         try:
@@ -715,26 +739,32 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
                            hint=f"it was written by another version or options; start a new --out, passing "
                                 f"--weights {cfg.out / 'weights.safetensors'} if that file exists") from None
         start = int(ck["step"])
+        if "ema" in ck and cfg.ema:
+            average_state = ck["ema"]
         stream.load_state(json.loads(ck["data"]))
         history = json.loads(ck["history"])
     elif ckpt_path.is_file():
         raise CvdError(f"{cfg.out} already holds a training run", hint="pass --resume to continue it, or choose another --out")
     (cfg.out / "config.json").write_text(json.dumps({k: str(v) for k, v in asdict(cfg).items()}, indent=1))
+    average = WeightAverage(model, cfg.ema) if cfg.ema else None  # a run resumed with --ema starts averaging here
+    if average and average_state is not None:
+        average.model.load_state_dict(average_state)
+    shown = average.model if average else model
     val = _validation_set(cfg)
     if cfg.data in ("stereo", "video"):
-        check = lambda: validate_self_supervised(cfg.data, model, val, device, nets.get("pose_net"))
+        check = lambda: validate_self_supervised(cfg.data, shown, val, device, nets.get("pose_net"))
     else:
-        check = lambda: validate(model, val, device)
+        check = lambda: validate(shown, val, device)
     log = open(cfg.out / "log.jsonl", "a")
     bar = tqdm(total=cfg.steps, initial=start, desc="train-prior", unit="step", disable=not progress)
     source = Prefetch(stream, cfg.batch_size) if cfg.data_workers > 0 else InProcess(stream, cfg.batch_size)
     try:
         for m in nets.values():
             m.train()
-        _train_steps(cfg, nets, opt, source, start, history, check, log, bar, ckpt_path, device, anchor)
+        _train_steps(cfg, nets, opt, source, start, history, check, log, bar, ckpt_path, device, anchor, average)
     finally:
         source.close()
     bar.close()
     final = history[-1] if history else check()
-    save_weights(model, cfg.out / "weights.safetensors", _weights_metadata(cfg, model, cfg.steps, final, history))
+    save_weights(shown, cfg.out / "weights.safetensors", _weights_metadata(cfg, shown, cfg.steps, final, history))
     return final

@@ -10,7 +10,8 @@ from cvd.errors import CvdError
 from cvd.losses import relative_l1_loss, stereo_losses, warp_horizontal
 from cvd.models.pydnet import PyDNet
 from cvd.models.weights import read_weights
-from cvd.train_prior import (InProcess, Prefetch, RgbdViews, StereoPairs, SyntheticViews, TrainPriorConfig, batch_loss,
+from cvd.train_prior import (InProcess, Prefetch, RgbdViews, StereoPairs, SyntheticViews, TrainPriorConfig, WeightAverage,
+                             batch_loss,
                              render_sequences, train_prior, validate)
 from tests.helpers import adam_losses, render_stereo_drive
 
@@ -152,3 +153,30 @@ def test_synthetic_training_validates_on_sequences_and_keeps_the_best(tmp_path):
     cfg.steps = 3
     with pytest.raises(CvdError, match="does not match"):
         train_prior(cfg, resume=True, progress=False)
+
+
+def test_weight_average_moves_by_one_minus_decay():
+    torch.manual_seed(0)
+    a, b = PyDNet(), PyDNet()
+    average = WeightAverage(a, decay=0.75)
+    average.update(b)
+    for p, q, r in zip(average.model.parameters(), a.parameters(), b.parameters()):
+        assert torch.allclose(p, 0.75 * q + 0.25 * r, atol=1e-6)
+
+
+def test_training_with_ema_saves_and_resumes_the_average(tmp_path, room_clip):
+    cfg = TrainPriorConfig(data="rgbd", data_dir=room_clip.root, out=tmp_path / "run", steps=2, batch_size=1,
+                           width=128, height=64, val_every=1, val_views=2, checkpoint_every=1, threads=1,
+                           data_workers=0, ema=0.5)
+    train_prior(cfg, progress=False)
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    saved, meta = read_weights(tmp_path / "run" / "weights.safetensors")
+    assert meta["ema"] == 0.5
+    moved = [k for k in saved if not torch.equal(ckpt["ema"][k], ckpt["model"][k])]
+    assert moved  # the average lags the trained weights ...
+    assert all(torch.allclose(saved[k], ckpt["ema"][k], atol=1e-2, rtol=1e-2) for k in saved)  # ... and is what ships
+    cfg.steps = 3
+    train_prior(cfg, resume=True, progress=False)
+    assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["step"] == 3
+    with pytest.raises(CvdError):
+        TrainPriorConfig(ema=1.0).validate()

@@ -54,13 +54,18 @@ class DepthNet(nn.Module):
         return self
 
     def predict_disparity(self, image: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) RGB in [0, 1], any size -> (B, 1, H, W) normalised disparity (finest head, upsampled)."""
-        H, W = image.shape[-2:]
-        ph, pw = (-H) % self.multiple, (-W) % self.multiple
-        x = F.pad(image, (0, pw, 0, ph), mode="replicate") if ph or pw else image
+        """(B, 3, H, W) RGB in [0, 1], any size -> (B, 1, H, W) normalised disparity (finest head, upsampled).
+
+        The image is resized to the nearest multiple of ``multiple`` on each side rather than
+        padded: padding shows the network content it never saw in training (at 384x216, 40
+        replicated rows raised the shipped PyD-Net's sequence AbsRel from 0.31 to 0.38; see
+        docs/model_card.md)."""
+        H, W = int(image.shape[-2]), int(image.shape[-1])  # ints also while tracing (ONNX export is at a fixed size)
+        m = self.multiple
+        size = (max(m, (H + m // 2) // m * m), max(m, (W + m // 2) // m * m))
+        x = F.interpolate(image, size=size, mode="bilinear", align_corners=False) if size != (H, W) else image
         disp = self.forward(x.contiguous(memory_format=torch.channels_last))[0]
-        disp = F.interpolate(disp, size=x.shape[-2:], mode="bilinear", align_corners=False)
-        return disp[..., :H, :W]
+        return F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False)
 
     def predict_depth(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) -> (B, H, W) depth in network units."""

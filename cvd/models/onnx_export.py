@@ -2,7 +2,7 @@
 
 The graph takes ``image`` (B, 3, H, W) float32 RGB in [0, 1] at the size it was
 exported for (the batch is dynamic) and returns ``depth`` (B, 1, H, W) in network
-units (see :mod:`cvd.models.base`); padding to the network's multiple is inside.
+units (see :mod:`cvd.models.base`); resizing to the network's multiple is inside.
 """
 
 from __future__ import annotations

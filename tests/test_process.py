@@ -175,5 +175,5 @@ def test_the_other_priors_fine_tune(clip_run, tmp_path, name):
     assert ft["final"]["total"] < 1.2 * ft["initial"]["total"]
     prior = evaluate(_prior_folder(run, tmp_path / "prior").root, gt.root)["depth"]["sequence"]["abs_rel"]
     # ... while the depth itself gets much better (measured AbsRel 0.137 -> 0.097 lapdepth-lite, whose 96x54
-    # working frames are resized to 96x48, and -> 0.031 fastmde; 0.065 for lapdepth-lite when it padded to 96x64)
+    # working frames are resized to 96x48; when the priors padded: -> 0.065 lapdepth-lite, -> 0.031 fastmde)
     assert evaluate(out, gt.root)["depth"]["sequence"]["abs_rel"] < 0.75 * prior

@@ -46,9 +46,9 @@ def _cmd_eval(args) -> int:
     from .result import write_json_atomic
 
     metrics = evaluate(args.pred, args.gt)
-    print(format_table(metrics))
     if args.json:
         write_json_atomic(Path(args.json), metrics)
+    print(format_table(metrics))
     return 0
 
 
@@ -501,13 +501,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handlers below
+        return code
     except CvdError as exc:
         if args.debug:
             raise
         sys.stderr.write(f"cvd: error: {exc.message}\n")
         sys.stderr.write(f"hint: {exc.hint or f'see cvd {args.command} --help'}\n")
         return exc.code
+    except BrokenPipeError:  # stdout closed early (cvd ... | head): stop quietly, as other tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except KeyboardInterrupt:
         if args.debug:
             raise

@@ -33,6 +33,14 @@ def test_synth_then_eval_round_trip(tmp_path):
     assert "abs_rel" in p.stdout and "consistency" in p.stdout
     metrics = json.loads((tmp_path / "m.json").read_text())
     assert metrics["depth"]["sequence"]["abs_rel"] == pytest.approx(0, abs=1e-7)
+    # Output into a pipe that is already closed (cvd eval ... | head): the JSON is written, no traceback.
+    (tmp_path / "m.json").unlink()
+    proc = subprocess.Popen([sys.executable, "-m", "cvd.cli", "eval", str(out), str(out), "--json", str(tmp_path / "m.json")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    assert proc.wait(timeout=300) == 1
+    assert proc.stderr.read() == ""
+    assert json.loads((tmp_path / "m.json").read_text())["frames"] == 6
 
 
 def test_bad_inputs_give_exit_2_without_traceback(tmp_path):

@@ -237,7 +237,10 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     estimates is the target where trusted; elsewhere the prior, fitted per frame to it
     (:func:`fit_inverse_depth`), and no nearer than the far-field bound (:func:`far_field_bound`,
     where it lies between ``FAR_MIN_RATIO`` and ``far_max_ratio`` times the frame's median
-    trusted depth).
+    trusted depth). With the bound on, pixels where the prior scaled by its median ratio is
+    beyond ``FAR_MIN_RATIO`` times that median are also no nearer than the scaled prior: a
+    positive shift in the disparity fit would put them all nearer than 1 / shift (on the
+    rendered street 603 the sky at 350 m came out at 0.2x its depth).
     """
     N = len(clip.images)
     H, W = clip.prior.shape[-2:]
@@ -274,6 +277,9 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
         if far is not None:
             typical = med[ok].median() if ok.any() else fill.median()
             bound = far[k].clamp_max(cfg.far_max_ratio * typical)
+            if ok.any():  # the fit's shift in disparity caps depth: far pixels also get the scaled prior
+                scaled = clip.prior[k] * (med[ok] / clip.prior[k][ok]).median()
+                fill = torch.where(scaled >= FAR_MIN_RATIO * typical, torch.maximum(fill, scaled), fill)
             fill = torch.maximum(fill, torch.where(bound >= FAR_MIN_RATIO * typical, bound, 0.0))
         target[k] = torch.where(ok, med, fill)
         trusted[k] = ok

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from cvd.errors import CvdError
-from cvd.finetune import FinetuneConfig, far_field_bound, fit_inverse_depth, warm_start_lr
+from cvd.finetune import FinetuneConfig, far_field_bound, fit_inverse_depth, triangulated_targets, warm_start_lr
 from cvd.geometry import relative_pose, rigid_flow
 from cvd.synth import SynthConfig, render_clip
 
@@ -69,6 +69,24 @@ def test_far_field_bound_is_a_lower_bound_that_reaches_the_sky(street_gt):
     assert sky.float().mean() > 0.05
     assert bound[sky].median() > 50  # far beyond what triangulation trusts (tens of metres)
     assert far_field_bound(clip, FinetuneConfig(far_sigma_px=0)) is None
+
+
+def test_far_field_target_keeps_the_prior_as_far_as_its_scale_says(street_gt):
+    """An expanding prior (depth^1.2) makes the disparity fit's shift positive, which caps the
+    fitted prior's depth at 1 / shift; where the prior, scaled by its median ratio to the
+    triangulated depth, is far (the sky), the target is at least that scaled prior."""
+    clip, depth = street_gt
+    prior = 5 * (depth / 5) ** 1.2
+    view = SimpleNamespace(**{**vars(clip), "prior": prior, "images": torch.zeros(len(depth), 3, *depth.shape[-2:])})
+    cfg = FinetuneConfig()
+    target, trusted = triangulated_targets(view, cfg)
+    sky = (depth > 300) & ~trusted
+    assert sky.float().mean() > 0.05
+    for k in range(len(depth)):
+        ratio = (target[k][trusted[k]] / prior[k][trusted[k]]).median()
+        assert (target[k][sky[k]] >= 0.999 * ratio * prior[k][sky[k]]).all()
+        affine = fit_inverse_depth(prior[k], target[k], trusted[k])
+        assert (affine[sky[k]] < 0.9 * ratio * prior[k][sky[k]]).float().mean() > 0.9  # the cap the rule lifts
 
 
 @pytest.mark.parametrize("bad", [{"far_sigma_px": -0.1}, {"far_max_ratio": 1.5}])

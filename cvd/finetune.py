@@ -81,7 +81,7 @@ class FinetuneConfig:
     lambda_disparity: float = 0.1
     robust_px: float = 2.0
     min_valid_fraction: float = 0.1
-    warm_start_steps: int = 300
+    warm_start_steps: int = 1000
     warm_start_batch: int = 4
     warm_start_lr: float = 3e-3
     min_parallax_deg: float = 0.3

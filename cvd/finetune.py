@@ -19,6 +19,7 @@ with the same inputs continues from the last checkpoint.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -367,11 +368,49 @@ def _evaluate(model, clip: ClipTensors, scale: float, cfg: FinetuneConfig) -> di
     return {"spatial": spatial, "disparity": disparity, "total": spatial + cfg.lambda_disparity * disparity}
 
 
-def _save_checkpoint(path: Path, key: str, model, opt, phase: str, done: int, history: list) -> None:
+def _save_checkpoint(path: Path, key: str, model, opt, phase: str, done: int, history: list,
+                     lr_scale: float = 1.0) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(), "phase": phase,
-                "done": done, "history": json.dumps(history)}, tmp)
+                "done": done, "history": json.dumps(history), "lr_scale": lr_scale}, tmp)
     os.replace(tmp, path)
+
+
+class LossSpikeGuard:
+    """Rolls an optimisation back when its loss climbs.
+
+    The mean loss of each window of ``window`` steps is compared with the best window's. Above
+    ``factor`` times it, the model and optimiser return to their state at the end of the best
+    window and ``lr_scale`` drops to a third; after ``max_restarts`` such returns the run stops.
+    (The rendered orbit 622 took the warm start's peak rate of 3e-3 badly: its loss rose from
+    0.15 to 1.6 over 150 steps and the network's output saturated for good.)"""
+
+    def __init__(self, model, opt, lr_scale: float = 1.0, window: int = 25, factor: float = 1.5,
+                 max_restarts: int = 3):
+        self.model, self.opt, self.lr_scale = model, opt, lr_scale
+        self.window, self.factor, self.max_restarts = window, factor, max_restarts
+        self.losses: list[float] = []
+        self.best, self.saved, self.restarts = math.inf, None, 0
+
+    def update(self, loss: float, done: int) -> int:
+        """Record the loss of the step that made ``done`` steps; returns the step count to go on from."""
+        self.losses.append(loss)
+        if len(self.losses) < self.window:
+            return done
+        mean, self.losses = sum(self.losses) / self.window, []
+        if mean < self.best:
+            self.best = mean
+            self.saved = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()), done)
+        elif mean > self.factor * self.best and self.saved is not None:
+            if self.restarts == self.max_restarts:
+                raise _diverged(f"the warm-start loss climbed again ({mean:.3g} against {self.best:.3g}) after "
+                                f"{self.restarts} restarts at lower learning rates")
+            self.restarts += 1
+            self.lr_scale /= 3
+            state, opt_state, done = self.saved
+            self.model.load_state_dict(state)
+            self.opt.load_state_dict(copy.deepcopy(opt_state))  # the optimiser updates its state in place
+        return done
 
 
 FULL_RATE_STEPS = 150  # shorter warm starts get a proportionally lower peak learning rate
@@ -460,22 +499,25 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         weight = torch.where(trusted, 1.0, cfg.prior_weight)
         log_target = torch.log(target.clamp_min(1e-3))
         N = len(clip.images)
+        guard = LossSpikeGuard(model, opt, resumed.get("lr_scale", 1.0) if resumed is not None else 1.0)
         bar = tqdm(total=steps, initial=done, desc="warm start", unit="step", disable=not progress)
         while done < steps:
-            set_lr(warm_start_lr(done, steps, cfg.warm_start_lr * model.warm_start_lr_scale))
+            set_lr(warm_start_lr(done, steps, cfg.warm_start_lr * model.warm_start_lr_scale * guard.lr_scale))
             frames = rng.choice(N, size=min(cfg.warm_start_batch, N), replace=False)
             idx = torch.from_numpy(frames).to(device)
             depth = _depth(model, clip.images[idx], scale)
             loss = (weight[idx] * (torch.log(depth) - log_target[idx]).abs()).mean()
             _step(loss, opt, params, cfg, f"at warm-start step {done}")
-            done += 1
+            done = guard.update(loss.item(), done + 1)
             bar.set_postfix(loss=f"{loss.item():.4f}")
-            bar.update(1)
+            bar.n = done
+            bar.refresh()
             if done % 100 == 0 or done == steps:
-                _save_checkpoint(ckpt_path, key, model, opt, "warm_start", done, history)
+                _save_checkpoint(ckpt_path, key, model, opt, "warm_start", done, history, guard.lr_scale)
         bar.close()
         history.append({"phase": "warm_start", "losses": _evaluate(model, clip, scale, cfg),
-                        "triangulated_fraction": float(trusted.float().mean())})
+                        "triangulated_fraction": float(trusted.float().mean()), "restarts": guard.restarts,
+                        "lr_scale": guard.lr_scale})
     set_lr(cfg.lr)
     if phase == "warm_start":
         phase, done = "epochs", 0

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from cvd.errors import CvdError
-from cvd.finetune import FinetuneConfig, far_field_bound, fit_inverse_depth, triangulated_targets, warm_start_lr
+from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, triangulated_targets,
+                          warm_start_lr)
 from cvd.geometry import relative_pose, rigid_flow
 from cvd.synth import SynthConfig, render_clip
 
@@ -34,6 +35,33 @@ def test_warm_start_lr_warms_up_then_decays_to_five_percent():
     assert lrs[-1] == pytest.approx(0.05 * peak, rel=1e-3)
     short = [warm_start_lr(s, 20, peak) for s in range(20)]  # a short warm start stays gentler
     assert max(short) == pytest.approx(peak * 20 / 150) and short[-1] < 0.1 * max(short)
+
+
+def test_loss_spike_guard_rolls_back_to_the_best_window_at_a_third_of_the_rate():
+    model = torch.nn.Linear(3, 1)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    guard = LossSpikeGuard(model, opt, window=5, factor=1.5, max_restarts=1)
+
+    def steps(losses, start):
+        done = start
+        for loss in losses:
+            model(torch.ones(1, 3)).sum().backward()
+            opt.step()
+            done = guard.update(loss, done + 1)
+        return done
+
+    assert steps([1.0] * 5 + [0.8] * 5, 0) == 10  # improving windows: no rollback
+    best = {k: v.clone() for k, v in model.state_dict().items()}
+    assert steps([1.1] * 5, 10) == 15  # worse than the best, within 1.5x: go on
+    assert torch.equal(opt.state_dict()["state"][0]["step"], torch.tensor(15.0))
+    assert steps([1.3] * 5, 15) == 10  # above 1.5 x 0.8: back to the end of the best window
+    assert guard.restarts == 1 and guard.lr_scale == pytest.approx(1 / 3)
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v, best[k])
+    assert torch.equal(opt.state_dict()["state"][0]["step"], torch.tensor(10.0))
+    with pytest.raises(CvdError, match="climbed again") as err:
+        steps([1.3] * 5, 10)
+    assert err.value.code == 3
 
 
 @pytest.fixture(scope="module")

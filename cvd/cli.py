@@ -149,6 +149,9 @@ def summary_text(r: dict, out: Path) -> str:
         if warm and warm[0]["triangulated_fraction"] < LOW_TRIANGULATED:
             lines.append(f"  warning     only {100 * warm[0]['triangulated_fraction']:.0f} % of the pixels could be triangulated "
                          "from the flow (little parallax or mostly moving content); the depth elsewhere rests on the prior")
+        if warm and warm[0].get("restarts"):
+            lines.append(f"  note        the warm-start loss climbed; it went back to its best state {warm[0]['restarts']} time(s) "
+                         f"and finished at {warm[0]['lr_scale']:.2g}x the learning rate")
         lines.append(f"  loss        {ft['initial']['total']:.4f} (prior) -> {ft['final']['total']:.4f} "
                      f"(spatial {ft['initial']['spatial']:.3f} -> {ft['final']['spatial']:.3f} px, "
                      f"disparity {ft['initial']['disparity']:.3f} -> {ft['final']['disparity']:.3f})")

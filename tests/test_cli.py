@@ -79,3 +79,6 @@ def test_summary_warns_when_little_can_be_triangulated():
     assert "only 14 % of the pixels" in summary_text(report, Path("out"))
     report["stages"]["finetune"]["history"][0]["triangulated_fraction"] = 0.9
     assert "warning" not in summary_text(report, Path("out"))
+    assert "warm-start loss climbed" not in summary_text(report, Path("out"))
+    report["stages"]["finetune"]["history"][0].update(restarts=1, lr_scale=1 / 3)
+    assert "best state 1 time(s) and finished at 0.33x" in summary_text(report, Path("out"))

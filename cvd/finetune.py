@@ -383,9 +383,10 @@ class LossSpikeGuard:
     ``factor`` times it, the model and optimiser return to their state at the end of the best
     window and ``lr_scale`` drops to a third; after ``max_restarts`` such returns the run stops.
     (The rendered orbit 622 took the warm start's peak rate of 3e-3 badly: its loss rose from
-    0.15 to 1.6 over 150 steps and the network's output saturated for good.)"""
+    0.15 to 1.6 over 150 steps and the network's output saturated for good. Healthy warm starts
+    swing by up to 1.6x between windows while the rate is high, e.g. room 621.)"""
 
-    def __init__(self, model, opt, lr_scale: float = 1.0, window: int = 25, factor: float = 1.5,
+    def __init__(self, model, opt, lr_scale: float = 1.0, window: int = 25, factor: float = 3.0,
                  max_restarts: int = 3):
         self.model, self.opt, self.lr_scale = model, opt, lr_scale
         self.window, self.factor, self.max_restarts = window, factor, max_restarts

@@ -509,8 +509,9 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             depth = _depth(model, clip.images[idx], scale)
             loss = (weight[idx] * (torch.log(depth) - log_target[idx]).abs()).mean()
             _step(loss, opt, params, cfg, f"at warm-start step {done}")
-            done = guard.update(loss.item(), done + 1)
-            bar.set_postfix(loss=f"{loss.item():.4f}")
+            value = loss.item()
+            done = guard.update(value, done + 1)
+            bar.set_postfix(loss=f"{value:.4f}")
             bar.n = done
             bar.refresh()
             if done % 100 == 0 or done == steps:

@@ -101,7 +101,7 @@ PROCESS_OPTIONS = {
     "max_gap": ("pairs", "max_gap"), "flow_method": ("flow", "method"), "dis_preset": ("flow", "dis_preset"),
     "prior": ("prior", "name"), "weights": ("prior", "weights"),
     "epochs": ("finetune", "epochs"), "lr": ("finetune", "lr"), "resolution": ("finetune", "resolution"),
-    "warm_start_steps": ("finetune", "warm_start_steps"),
+    "warm_start_steps": ("finetune", "warm_start_steps"), "precision": ("finetune", "precision"),
     "max_depth": ("export", "max_depth"), "voxel_size": ("export", "voxel_size"),
     "device": (None, "device"), "threads": (None, "threads"),
 }
@@ -372,6 +372,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
                    help="where the networks run; auto = CUDA when present (default: preset, auto)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch, 0 = all (default: preset, 0)")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default=None,
+                   help="number format of the fine-tuning passes; auto = bfloat16 where the CPU (AMX, AVX512-BF16) "
+                        "or GPU computes it natively, else float32; depth is always written in float32 "
+                        "(default: preset; auto, paper: fp32)")
     g = p.add_argument_group("frames")
     g.add_argument("--fps", type=float, default=None, help="resample the clip to this frame rate")
     g.add_argument("--max-frames", type=int, default=None, help="keep at most N frames, uniformly spaced "

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from .cache import StageDir, fingerprint
+from .device import PRECISIONS, autocast_dtype
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .flow import FlowStore
 from .geometry import (inverse_depth_normal_terms, pixel_grid, relative_pose, rescale_intrinsics, sample,
@@ -69,6 +70,9 @@ class FinetuneConfig:
     :func:`far_field_bound`); prior_weight: warm-start weight of prior pixels;
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
+    precision: number format of the training passes: "auto" (bfloat16 autocast where the
+    device computes it natively, see :func:`cvd.device.native_bf16`; float32 elsewhere), "bf16"
+    or "fp32" (evaluation and the written depth are always float32);
     grad_clip: gradient-norm limit (0: off); diverge_factor: stop when an epoch's loss
     exceeds this times the starting loss; max_saturated: stop when more than this share
     of the depth sits at the network's bounds (the degenerate all-far solution, where the
@@ -94,6 +98,7 @@ class FinetuneConfig:
     prior_weight: float = 0.1
     anchor_weight: float = 0.0
     smoothness_weight: float = 0.0
+    precision: str = "auto"
     grad_clip: float = 1.0
     diverge_factor: float = 10.0
     max_saturated: float = 0.5
@@ -106,6 +111,8 @@ class FinetuneConfig:
             raise CvdError(f"finetune.resolution must be in [0.1, 1], got {self.resolution}")
         if self.epochs < 0 or self.warm_start_steps < 0 or self.pairs_per_batch < 1 or self.warm_start_batch < 1:
             raise CvdError("finetune.epochs and warm_start_steps must be >= 0, batch sizes >= 1")
+        if self.precision not in PRECISIONS:
+            raise CvdError(f"finetune.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.far_sigma_px < 0 or self.far_max_ratio <= FAR_MIN_RATIO:
             raise CvdError(f"finetune.far_sigma_px must be >= 0 (0: off) and finetune.far_max_ratio above "
                            f"{FAR_MIN_RATIO:g}, got {self.far_sigma_px} and {self.far_max_ratio}",
@@ -184,9 +191,12 @@ def saturated_share(depth: torch.Tensor, scale: float) -> float:
     return float(((depth > 0.95 * far) | (depth < 1.05 * near)).float().mean())
 
 
-def _depth(model, images: torch.Tensor, scale: float) -> torch.Tensor:
-    """(B, 3, H, W) -> (B, H, W) depth in SfM units."""
-    return scale * disparity_to_depth(model.predict_disparity(images))[:, 0]
+def _depth(model, images: torch.Tensor, scale: float, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """(B, 3, H, W) -> (B, H, W) float32 depth in SfM units; the network runs under autocast to
+    ``dtype`` when given."""
+    with torch.autocast(images.device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+        disparity = model.predict_disparity(images)
+    return scale * disparity_to_depth(disparity.float())[:, 0]
 
 
 def pair_losses(depth: torch.Tensor, index: dict, batch: dict, clip: ClipTensors, cfg: FinetuneConfig):
@@ -476,9 +486,10 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         for p in model.encoder.parameters():
             p.requires_grad_(False)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
     clip = ClipTensors(rec, store, prior, cfg, device)
     scale = prior.scale
+    dtype = autocast_dtype(cfg.precision, device)
     history: list[dict] = []
     phase, done = "warm_start", 0
     if resumed is not None:
@@ -506,7 +517,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             set_lr(warm_start_lr(done, steps, cfg.warm_start_lr * model.warm_start_lr_scale * guard.lr_scale))
             frames = rng.choice(N, size=min(cfg.warm_start_batch, N), replace=False)
             idx = torch.from_numpy(frames).to(device)
-            depth = _depth(model, clip.images[idx], scale)
+            depth = _depth(model, clip.images[idx], scale, dtype)
             loss = (weight[idx] * (torch.log(depth) - log_target[idx]).abs()).mean()
             _step(loss, opt, params, cfg, f"at warm-start step {done}")
             value = loss.item()
@@ -538,7 +549,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             frames = sorted(set(batch["src"]))
             index = {k: n for n, k in enumerate(frames)}
             idx = torch.tensor(frames, device=device)
-            depth = _depth(model, clip.images[idx], scale)
+            depth = _depth(model, clip.images[idx], scale, dtype)
             spatial, disparity = pair_losses(depth, index, batch, clip, cfg)
             loss = spatial + cfg.lambda_disparity * disparity
             terms = {"spatial": spatial, "disparity": disparity}

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
-from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, triangulated_targets,
-                          warm_start_lr)
+from cvd.finetune import (FinetuneConfig, LossSpikeGuard, _depth, far_field_bound, fit_inverse_depth,
+                          triangulated_targets, warm_start_lr)
 from cvd.geometry import relative_pose, rigid_flow
+from cvd.models.pydnet import PyDNet
 from cvd.synth import SynthConfig, render_clip
 
 
@@ -121,3 +123,30 @@ def test_far_field_target_keeps_the_prior_as_far_as_its_scale_says(street_gt):
 def test_far_field_settings_are_checked(bad):
     with pytest.raises(CvdError, match="far_"):
         FinetuneConfig(**bad).validate()
+
+
+def test_precision_setting_picks_the_autocast_dtype():
+    cpu = torch.device("cpu")
+    assert autocast_dtype("fp32", cpu) is None
+    assert autocast_dtype("bf16", cpu) is torch.bfloat16
+    assert autocast_dtype("auto", cpu) is (torch.bfloat16 if native_bf16(cpu) else None)
+    with pytest.raises(CvdError, match="precision"):
+        autocast_dtype("fp16", cpu)
+    with pytest.raises(CvdError, match="finetune.precision"):
+        FinetuneConfig(precision="half").validate()
+
+
+def test_bf16_training_pass_gives_float32_depth_near_the_float32_pass_with_gradients():
+    torch.manual_seed(0)
+    model = PyDNet()
+    images = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        exact = _depth(model, images, 2.0)
+    mixed = _depth(model, images, 2.0, torch.bfloat16)
+    assert exact.dtype == mixed.dtype == torch.float32 and mixed.shape == (2, 64, 96)
+    error = ((mixed.detach() - exact).abs() / exact)
+    assert float(error.max()) < 0.02 and float(error.mean()) > 0  # bfloat16 keeps 8 bits of mantissa
+    mixed.mean().backward()
+    grads = [p.grad for p in model.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0

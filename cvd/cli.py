@@ -387,8 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("structure from motion")
     g.add_argument("--camera-model", default=None,
                    choices=["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
-                   help="COLMAP camera model of the one shared camera; auto maps with SIMPLE_RADIAL and "
-                        "SIMPLE_PINHOLE and keeps the lower reprojection error (docs/pipeline.md) (default: auto)")
+                   help="COLMAP camera model of the one shared camera; auto maps with SIMPLE_RADIAL and, where its "
+                        "distortion moves the image corners by 0.5 px or more, with SIMPLE_PINHOLE too, and keeps the "
+                        "lower reprojection error (docs/pipeline.md) (default: auto)")
     g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
                    help="known pinhole intrinsics in input-frame pixels; kept fixed (the global mapper then runs first)")
     g.add_argument("--mapper", choices=["incremental", "global"], default=None,

@@ -48,8 +48,13 @@ CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL",
 # (among those registering enough frames): on a rendered orbit clip SIMPLE_RADIAL traded focal
 # length for distortion (3 % low) where SIMPLE_PINHOLE was 0.4 % off, while on a short
 # low-parallax clip SIMPLE_PINHOLE drifted to 3.7x the focal length; in both the better model
-# had the lower reprojection error.
+# had the lower reprojection error. SIMPLE_PINHOLE is mapped only when SIMPLE_RADIAL's distortion
+# moves some image corner by more than NEGLIGIBLE_DISTORTION_PX: on the rendered room 621, orbit 622
+# and street 623 (no distortion) SIMPLE_RADIAL came out at k ~ 1e-3, 0.1 px at the corners, and
+# mapping again with SIMPLE_PINHOLE (25-65 s of the SfM stage's 78-185 s on 2 cores) gave the same
+# reprojection error to 0.01 px.
 AUTO_CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE")
+NEGLIGIBLE_DISTORTION_PX = 0.5
 
 
 @dataclass
@@ -314,14 +319,28 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
             rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
             n = rec.num_reg_images() if rec is not None else 0
             error = float(rec.compute_mean_reprojection_error()) if n else float("inf")
+            shift = distortion_shift_px(next(iter(rec.cameras.values()))) if n else float("nan")
             tried[f"{model}/{mapper}"] = {"registered": n, "reprojection_error_px": round(error, 4),
-                                          "seconds": round(time.perf_counter() - t0, 1)}
+                                          "distortion_px": round(shift, 3), "seconds": round(time.perf_counter() - t0, 1)}
             score = (min(n, enough), -error)  # enough frames first, then the lower reprojection error
             if rec is not None and (best_score is None or score > best_score):
                 best, best_mapper, best_score = rec, mapper, score
             if n >= enough:
                 break
+        if len(models) > 1 and n >= enough and shift < NEGLIGIBLE_DISTORTION_PX:
+            break  # a pinhole model would explain the matches no better
     return best, best_mapper, {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
+
+
+def distortion_shift_px(camera) -> float:
+    """Largest distance in pixels between an image corner and where the camera's pinhole part
+    (its calibration matrix alone) would put the same ray: how much its lens distortion matters."""
+    w, h = camera.width, camera.height
+    corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], float)
+    K = camera.calibration_matrix()
+    rays = camera.cam_from_img(corners)
+    pinhole = rays * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return float(np.linalg.norm(pinhole - corners, axis=1).max())
 
 
 def _set_camera_model(db: Path, model: str) -> None:

@@ -9,7 +9,7 @@ from cvd.errors import CvdError
 from cvd.metrics import flow_metrics, pose_metrics
 from cvd.pipeline import ProcessConfig, process
 from cvd.result import ResultFolder
-from cvd.sfm import fill_unregistered, pose_outliers
+from cvd.sfm import NEGLIGIBLE_DISTORTION_PX, distortion_shift_px, fill_unregistered, pose_outliers
 from cvd.synth import SynthConfig, render_clip
 from cvd.synth.scenes import Scene, SceneObject, quad
 from cvd.synth.textures import make_texture, mip_pyramid
@@ -37,6 +37,25 @@ def test_poses_are_accurate(room_run):
     m = pose_metrics(*_poses(gt, result.out))
     assert m["rotation_error_deg_median"] < 0.5
     assert m["ate_percent"] < 1.0
+
+
+def test_distortion_shift_is_the_corner_displacement():
+    import pycolmap  # cvd.sfm, imported above, has loaded cv2 first
+
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 500.0, 640, 360)
+    cam.params = [500.0, 320.0, 180.0, 0.01]
+    r = np.hypot(320, 180) / 500  # the corner's normalised radius; the shift is about f k r^3
+    assert distortion_shift_px(cam) == pytest.approx(500 * 0.01 * r**3, rel=0.05)
+    cam.params = [500.0, 320.0, 180.0, 0.0]
+    assert distortion_shift_px(cam) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_auto_camera_model_maps_a_pinhole_only_when_the_distortion_matters(room_run):
+    tried = room_run[1].report["stages"]["sfm"]["mappers_tried"]
+    radial = tried["SIMPLE_RADIAL/global"]
+    assert radial["registered"] == 24
+    pinhole_tried = any(k.startswith("SIMPLE_PINHOLE/") for k in tried)
+    assert pinhole_tried == (radial["distortion_px"] >= NEGLIGIBLE_DISTORTION_PX)
 
 
 def test_flow_is_accurate_and_masks_keep_most_visible_pixels(room_run):

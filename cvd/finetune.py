@@ -87,7 +87,7 @@ class FinetuneConfig:
     robust_px: float = 2.0
     min_valid_fraction: float = 0.1
     warm_start_steps: int = 1000
-    warm_start_batch: int = 4
+    warm_start_batch: int = 2
     warm_start_lr: float = 3e-3
     min_parallax_deg: float = 0.3
     triangulation_max_gap: int = 8
@@ -191,7 +191,7 @@ def saturated_share(depth: torch.Tensor, scale: float) -> float:
     return float(((depth > 0.95 * far) | (depth < 1.05 * near)).float().mean())
 
 
-def _depth(model, images: torch.Tensor, scale: float, dtype: torch.dtype | None = None) -> torch.Tensor:
+def network_depth(model, images: torch.Tensor, scale: float, dtype: torch.dtype | None = None) -> torch.Tensor:
     """(B, 3, H, W) -> (B, H, W) float32 depth in SfM units; the network runs under autocast to
     ``dtype`` when given."""
     with torch.autocast(images.device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None):
@@ -356,7 +356,7 @@ def fit_inverse_depth(prior: torch.Tensor, depth: torch.Tensor, mask: torch.Tens
 def _predict_all(model, clip: ClipTensors, scale: float) -> torch.Tensor:
     """(N, H, W) depth of every frame at working resolution, 4 frames a pass, in eval mode."""
     model.eval()
-    depth = torch.cat([_depth(model, clip.images[k:k + 4], scale) for k in range(0, len(clip.images), 4)])
+    depth = torch.cat([network_depth(model, clip.images[k:k + 4], scale) for k in range(0, len(clip.images), 4)])
     model.train()
     return depth
 
@@ -512,12 +512,13 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         log_target = torch.log(target.clamp_min(1e-3))
         N = len(clip.images)
         guard = LossSpikeGuard(model, opt, resumed.get("lr_scale", 1.0) if resumed is not None else 1.0)
+        t_phase = time.perf_counter()
         bar = tqdm(total=steps, initial=done, desc="warm start", unit="step", disable=not progress)
         while done < steps:
             set_lr(warm_start_lr(done, steps, cfg.warm_start_lr * model.warm_start_lr_scale * guard.lr_scale))
             frames = rng.choice(N, size=min(cfg.warm_start_batch, N), replace=False)
             idx = torch.from_numpy(frames).to(device)
-            depth = _depth(model, clip.images[idx], scale, dtype)
+            depth = network_depth(model, clip.images[idx], scale, dtype)
             loss = (weight[idx] * (torch.log(depth) - log_target[idx]).abs()).mean()
             _step(loss, opt, params, cfg, f"at warm-start step {done}")
             value = loss.item()
@@ -530,7 +531,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         bar.close()
         history.append({"phase": "warm_start", "losses": _evaluate(model, clip, scale, cfg),
                         "triangulated_fraction": float(trusted.float().mean()), "restarts": guard.restarts,
-                        "lr_scale": guard.lr_scale})
+                        "lr_scale": guard.lr_scale, "seconds": round(time.perf_counter() - t_phase, 2)})
     set_lr(cfg.lr)
     if phase == "warm_start":
         phase, done = "epochs", 0
@@ -542,6 +543,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
                disable=not progress)
     while done < cfg.epochs:
         order = rng.permutation(P)
+        t_phase = time.perf_counter()
         sums = {"spatial": 0.0, "disparity": 0.0, "anchor": 0.0, "smoothness": 0.0, "saturated": 0.0}
         for s in range(steps_per_epoch):
             ids = [int(p) for p in order[s * cfg.pairs_per_batch:(s + 1) * cfg.pairs_per_batch]]
@@ -549,7 +551,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             frames = sorted(set(batch["src"]))
             index = {k: n for n, k in enumerate(frames)}
             idx = torch.tensor(frames, device=device)
-            depth = _depth(model, clip.images[idx], scale, dtype)
+            depth = network_depth(model, clip.images[idx], scale, dtype)
             spatial, disparity = pair_losses(depth, index, batch, clip, cfg)
             loss = spatial + cfg.lambda_disparity * disparity
             terms = {"spatial": spatial, "disparity": disparity}
@@ -567,7 +569,8 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             bar.update(1)
         done += 1
         epoch_total = sums["spatial"] + cfg.lambda_disparity * sums["disparity"]
-        history.append({"phase": "epoch", "epoch": done, "train": sums, "train_total": epoch_total})
+        history.append({"phase": "epoch", "epoch": done, "train": sums, "train_total": epoch_total,
+                        "seconds": round(time.perf_counter() - t_phase, 2)})
         if epoch_total > cfg.diverge_factor * max(initial["total"], 1e-6):
             raise _diverged(f"epoch {done} loss {epoch_total:.3g} is over {cfg.diverge_factor:g}x "
                             f"the starting {initial['total']:.3g}")

@@ -1,7 +1,7 @@
 """The fine-tuning working set: model, gradients, optimiser state and one batch of activations.
 
     python examples/bench_finetune_memory.py                     # default preset (half resolution)
-    python examples/bench_finetune_memory.py --resolution 1.0    # paper preset's full resolution
+    python examples/bench_finetune_memory.py --resolution 1.0 --precision fp32   # paper preset
 
 Model, gradient and Adam-state sizes are counted from the tensors; the activations of one
 optimiser step (``--pairs`` pairs of 384x216 depth frames at ``--resolution``, both directions,
@@ -16,8 +16,9 @@ import resource
 
 import torch
 
+from cvd.device import PRECISIONS, autocast_dtype
+from cvd.finetune import network_depth
 from cvd.losses import geometric_pair_losses
-from cvd.models.base import disparity_to_depth
 from cvd.prior import load_prior
 
 
@@ -30,13 +31,15 @@ def main():
     ap.add_argument("--resolution", type=float, default=0.5)
     ap.add_argument("--pairs", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precision", choices=PRECISIONS, default="auto", help="as finetune.precision (default: auto)")
     args = ap.parse_args()
+    dtype = autocast_dtype(args.precision, torch.device("cpu"))
     torch.set_num_threads(args.threads)
     W, H = round(384 * args.resolution), round(216 * args.resolution)
     frames = min(2 * args.pairs, args.pairs + 3)  # hierarchical pairs share frames: about 7 for 4 pairs
     model, _ = load_prior(None)
     model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)
     images = torch.rand(frames, 3, H, W)
     K = torch.tensor([[W * 0.8, 0, W / 2], [0, W * 0.8, H / 2], [0, 0, 1]]).expand(2 * args.pairs, 3, 3)
     T = torch.eye(4).expand(2 * args.pairs, 4, 4).clone()
@@ -47,7 +50,7 @@ def main():
     dst = (src + 1) % frames
     base = peak_mb()
     for _ in range(3):  # the first steps allocate Adam's state and the allocator's pools
-        depth = disparity_to_depth(model.predict_disparity(images))[:, 0]
+        depth = network_depth(model, images, 1.0, dtype)
         s, d, _ = geometric_pair_losses(depth[src], depth[dst], flow, mask, K, K, T, 2.0)
         opt.zero_grad()
         (s + 0.1 * d).mean().backward()
@@ -56,7 +59,8 @@ def main():
     n = sum(p.numel() for p in model.parameters())
     model_mb = n * 4 / 2**20
     adam_mb = sum(v.numel() * v.element_size() for st in opt.state.values() for v in st.values() if torch.is_tensor(v)) / 2**20
-    print(f"working size {W}x{H}, {args.pairs} pairs ({frames} frames in one forward pass)")
+    print(f"working size {W}x{H}, {args.pairs} pairs ({frames} frames in one forward pass), "
+          f"{'float32' if dtype is None else 'bfloat16 autocast'}")
     print(f"model {model_mb:.1f} MB, gradients {model_mb:.1f} MB, Adam state {adam_mb:.1f} MB ({n:,} parameters)")
     print(f"one optimiser step raises peak resident memory by {step_mb:.0f} MB (activations, gradients, Adam state, "
           f"allocator pools) over {base:.0f} MB before it")

@@ -8,7 +8,7 @@ import torch
 
 from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
-from cvd.finetune import (FinetuneConfig, LossSpikeGuard, _depth, far_field_bound, fit_inverse_depth,
+from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, network_depth,
                           triangulated_targets, warm_start_lr)
 from cvd.geometry import relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
@@ -141,8 +141,8 @@ def test_bf16_training_pass_gives_float32_depth_near_the_float32_pass_with_gradi
     model = PyDNet()
     images = torch.rand(2, 3, 64, 96)
     with torch.no_grad():
-        exact = _depth(model, images, 2.0)
-    mixed = _depth(model, images, 2.0, torch.bfloat16)
+        exact = network_depth(model, images, 2.0)
+    mixed = network_depth(model, images, 2.0, torch.bfloat16)
     assert exact.dtype == mixed.dtype == torch.float32 and mixed.shape == (2, 64, 96)
     error = ((mixed.detach() - exact).abs() / exact)
     assert float(error.max()) < 0.02 and float(error.mean()) > 0  # bfloat16 keeps 8 bits of mantissa

@@ -379,10 +379,11 @@ def _evaluate(model, clip: ClipTensors, scale: float, cfg: FinetuneConfig) -> di
 
 
 def _save_checkpoint(path: Path, key: str, model, opt, phase: str, done: int, history: list,
-                     lr_scale: float = 1.0) -> None:
+                     lr_scale: float = 1.0, restarts: int = 0) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(), "phase": phase,
-                "done": done, "history": json.dumps(history), "lr_scale": lr_scale}, tmp)
+                "done": done, "history": json.dumps(history), "lr_scale": lr_scale,
+                "restarts": restarts}, tmp)
     os.replace(tmp, path)
 
 
@@ -396,12 +397,12 @@ class LossSpikeGuard:
     0.15 to 1.6 over 150 steps and the network's output saturated for good. Healthy warm starts
     swing by up to 1.6x between windows while the rate is high, e.g. room 621.)"""
 
-    def __init__(self, model, opt, lr_scale: float = 1.0, window: int = 25, factor: float = 3.0,
-                 max_restarts: int = 3):
+    def __init__(self, model, opt, lr_scale: float = 1.0, restarts: int = 0, window: int = 25,
+                 factor: float = 3.0, max_restarts: int = 3):
         self.model, self.opt, self.lr_scale = model, opt, lr_scale
         self.window, self.factor, self.max_restarts = window, factor, max_restarts
         self.losses: list[float] = []
-        self.best, self.saved, self.restarts = math.inf, None, 0
+        self.best, self.saved, self.restarts = math.inf, None, restarts
 
     def update(self, loss: float, done: int) -> int:
         """Record the loss of the step that made ``done`` steps; returns the step count to go on from."""
@@ -511,7 +512,8 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         weight = torch.where(trusted, 1.0, cfg.prior_weight)
         log_target = torch.log(target.clamp_min(1e-3))
         N = len(clip.images)
-        guard = LossSpikeGuard(model, opt, resumed.get("lr_scale", 1.0) if resumed is not None else 1.0)
+        guard = LossSpikeGuard(model, opt, *((resumed.get("lr_scale", 1.0), resumed.get("restarts", 0))
+                                             if resumed is not None else (1.0, 0)))
         t_phase = time.perf_counter()
         bar = tqdm(total=steps, initial=done, desc="warm start", unit="step", disable=not progress)
         while done < steps:
@@ -527,7 +529,8 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
             bar.n = done
             bar.refresh()
             if done % 100 == 0 or done == steps:
-                _save_checkpoint(ckpt_path, key, model, opt, "warm_start", done, history, guard.lr_scale)
+                _save_checkpoint(ckpt_path, key, model, opt, "warm_start", done, history, guard.lr_scale,
+                                 guard.restarts)
         bar.close()
         history.append({"phase": "warm_start", "losses": _evaluate(model, clip, scale, cfg),
                         "triangulated_fraction": float(trusted.float().mean()), "restarts": guard.restarts,

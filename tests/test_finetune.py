@@ -89,6 +89,16 @@ def street_gt(tmp_path_factory):
     return view, depth
 
 
+def test_a_resumed_guard_keeps_counting_its_restarts():
+    model = torch.nn.Linear(3, 1)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    guard = LossSpikeGuard(model, opt, lr_scale=1 / 9, restarts=2, window=2, factor=1.5, max_restarts=2)
+    assert guard.update(1.0, 1) == 1 and guard.update(1.0, 2) == 2  # the best window
+    guard.update(2.0, 3)
+    with pytest.raises(CvdError, match="after 2 restarts"):
+        guard.update(2.0, 4)
+
+
 def test_far_field_bound_is_a_lower_bound_that_reaches_the_sky(street_gt):
     clip, depth = street_gt
     bound = far_field_bound(clip, FinetuneConfig(far_sigma_px=0.2))

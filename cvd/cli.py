@@ -388,7 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--camera-model", default=None,
                    choices=["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
                    help="COLMAP camera model of the one shared camera; auto maps with SIMPLE_RADIAL and, where its "
-                        "distortion moves the image corners by 0.5 px or more, with SIMPLE_PINHOLE too, and keeps the "
+                        "distortion moves the image corners by 1 px or more, with SIMPLE_PINHOLE too, and keeps the "
                         "lower reprojection error (docs/pipeline.md) (default: auto)")
     g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
                    help="known pinhole intrinsics in input-frame pixels; kept fixed (the global mapper then runs first)")
@@ -396,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="COLMAP mapper; the other one is tried when too few frames register (default: global)")
     g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default=None,
                    help="feature matching: all pairs, or a sliding window plus gaps 2^k; auto = exhaustive "
-                        "up to 64 frames (default: auto)")
+                        "up to 24 frames, else a window of 20 (default: auto)")
     g.add_argument("--mask-dir", type=Path, default=None,
                    help="masks named like the frames (black = ignore, e.g. moving people)")
     g = p.add_argument_group("pairs and flow")

@@ -49,12 +49,12 @@ CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL",
 # length for distortion (3 % low) where SIMPLE_PINHOLE was 0.4 % off, while on a short
 # low-parallax clip SIMPLE_PINHOLE drifted to 3.7x the focal length; in both the better model
 # had the lower reprojection error. SIMPLE_PINHOLE is mapped only when SIMPLE_RADIAL's distortion
-# moves some image corner by more than NEGLIGIBLE_DISTORTION_PX: on the rendered room 621, orbit 622
-# and street 623 (no distortion) SIMPLE_RADIAL came out at k ~ 1e-3, 0.1 px at the corners, and
-# mapping again with SIMPLE_PINHOLE (25-65 s of the SfM stage's 78-185 s on 2 cores) gave the same
-# reprojection error to 0.01 px.
+# moves some image corner by NEGLIGIBLE_DISTORTION_PX or more (orbit 502's k = -0.016: about 3 px).
+# Rendered clips without distortion (60 frames, 640x360, 2 cores): corner shifts of 0.06-0.6 px
+# gave the same reprojection error with either model to 0.005 px (rooms 621 and 631, orbits 622
+# and 632), where mapping again cost 22-33 s; at 1.4 px (street 623) SIMPLE_PINHOLE's was 4 % lower.
 AUTO_CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE")
-NEGLIGIBLE_DISTORTION_PX = 0.5
+NEGLIGIBLE_DISTORTION_PX = 1.0
 
 
 @dataclass
@@ -65,8 +65,9 @@ class SfmConfig:
     "global" (GLOMAP) or "incremental"; fallback_global: retry with the other mapper when
     fewer than ``fallback_below`` of the frames register; matching: "exhaustive"
     (all pairs), "sequential" (window ``overlap`` plus pairs at gaps 2^k) or
-    "auto" (exhaustive up to ``exhaustive_max_frames`` frames: on a rendered orbit
-    clip sequential matching gave 3 deg / ATE 18 %, exhaustive 0.08 deg / 0.11 %); mask_dir: black = ignore (moving objects); min_registered:
+    "auto" (exhaustive up to ``exhaustive_max_frames`` frames, where a window of ``overlap``
+    covers most pairs anyway; with the global mapper a window of 20 was as accurate as exhaustive
+    matching on the rendered 60-frame clips at a quarter of its time, see docs/pipeline.md); mask_dir: black = ignore (moving objects); min_registered:
     fraction below which the stage fails with exit code 3; max_homography_inliers:
     median fraction of a pair's verified matches that one homography explains,
     at or above which the clip counts as rotation-only (exit code 3); measured
@@ -80,10 +81,10 @@ class SfmConfig:
     intrinsics: tuple[float, float, float, float] | None = None
     mapper: str = "global"
     matching: str = "auto"
-    exhaustive_max_frames: int = 64
+    exhaustive_max_frames: int = 24
     fallback_global: bool = True
     fallback_below: float = 0.9
-    overlap: int = 10
+    overlap: int = 20
     max_features: int = 4096
     mask_dir: Path | None = None
     min_registered: float = 0.5

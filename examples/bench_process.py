@@ -7,8 +7,9 @@
 Each clip is rendered with ``cvd synth`` (static scene, 640x360 by default) and processed with
 ``cvd process --preset P`` in a subprocess, so peak memory is that run's own. The first preset
 runs every stage; later presets reuse its preprocessing (frames, sfm, pairs, flow: their config
-is the same in both presets) and their end-to-end time adds the first run's preprocessing time,
-their peak memory is the larger of both runs'. The "prior" row is the prior stage's depth
+is the same in both presets; where a preset's own settings differ, the cache reruns those
+stages) and their end-to-end time adds the first run's time for the stages they reused, their
+peak memory is then the larger of both runs'. The "prior" row is the prior stage's depth
 (scaled to the SfM units) of the first run. All depth metrics use one scale per sequence.
 Prints a table and writes OUT/results.json.
 """
@@ -27,6 +28,17 @@ from cvd.bench import prior_folder, scores
 from cvd.result import ResultFolder
 
 PREPROCESSING = ("frames", "sfm", "pairs", "flow")
+
+
+def reused_stages(first: dict, later: dict) -> list[str]:
+    """The preprocessing stages a later preset reused from the first one (their settings, and
+    those of every stage before them, agree): its time for these is the first run's."""
+    same = []
+    for stage in PREPROCESSING:
+        if first[stage] != later[stage] or first["threads"] != later["threads"]:
+            break
+        same.append(stage)
+    return same
 
 
 def run_clip(scene: str, seed: int, args) -> list[dict]:
@@ -58,8 +70,10 @@ def run_clip(scene: str, seed: int, args) -> list[dict]:
         seconds, peak = dict(report["seconds"]), max(report["peak_rss_mb"].values())
         if first is not None:
             base = json.loads((first / "report.json").read_text())
-            seconds.update({s: base["seconds"][s] for s in PREPROCESSING})
-            peak = max(peak, max(base["peak_rss_mb"].values()))
+            reused = reused_stages(base["config"], report["config"])
+            seconds.update({s: base["seconds"][s] for s in reused})
+            if reused:
+                peak = max(peak, max(base["peak_rss_mb"].values()))
         else:
             first = out
             rows.append({"clip": root.name, "scene": scene, "seed": seed, "preset": "prior", "exit": 0,

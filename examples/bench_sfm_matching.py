@@ -1,0 +1,85 @@
+"""Exhaustive against sequential feature matching, timed, with the pose accuracy of one global mapping.
+
+    cvd synth runs/sfm_bench/gt --scene orbit --frames 60 --size 640x360 --seed 622
+    cvd process runs/sfm_bench/gt/frames --out runs/sfm_bench/out --stop-after frames
+    python examples/bench_sfm_matching.py runs/sfm_bench/out/work/frames/sfm runs/sfm_bench/gt
+
+For each matching (``exhaustive``, ``window20``, ``window10``: sequential with that window plus
+pairs at gaps 2^k, as the sfm stage runs it) the SfM images are matched into a fresh COLMAP
+database and mapped once with GLOMAP and a SIMPLE_RADIAL camera. Prints the seconds of feature
+extraction, matching and mapping, and the median relative rotation error, ATE (percent of the
+trajectory) and focal length error against the ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+import cv2  # noqa: F401  -- before pycolmap (see cvd/sfm.py)
+import numpy as np
+import pycolmap  # isort: skip
+
+from cvd.metrics import pose_metrics
+from cvd.result import ResultFolder
+
+
+def run(images: Path, gt: ResultFolder, matching: str, work: Path, threads: int) -> str:
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    db = work / "database.db"
+    names = sorted(p.name for p in images.glob("*.jpg"))
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = threads
+    extraction.sift.max_num_features = 4096
+    t0 = time.perf_counter()
+    pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    t1 = time.perf_counter()
+    options = pycolmap.FeatureMatchingOptions()
+    options.num_threads = threads
+    if matching == "exhaustive":
+        pycolmap.match_exhaustive(db, matching_options=options, device=pycolmap.Device.cpu)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = int(matching.removeprefix("window"))
+        pairing.quadratic_overlap = True
+        pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu)
+    t2 = time.perf_counter()
+    mapping = pycolmap.GlobalPipelineOptions()
+    mapping.num_threads = threads
+    (work / "sparse").mkdir()
+    recs = pycolmap.global_mapping(db, images, work / "sparse", mapping)
+    t3 = time.perf_counter()
+    rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    gt_cams = gt.read_cameras()
+    keep = [k for k, n in enumerate(names) if n in by_name]
+    pred = np.stack([np.vstack([by_name[names[k]].cam_from_world().matrix(), [0, 0, 0, 1]]) for k in keep])
+    poses = pose_metrics(pred, gt_cams.poses()[keep])
+    cam = next(iter(rec.cameras.values()))
+    focal = cam.params[0] * gt_cams.width / cam.width
+    return (f"{matching:10s} extract {t1 - t0:5.1f} s  match {t2 - t1:5.1f} s  map {t3 - t2:5.1f} s  "
+            f"registered {len(keep)}/{len(names)}  rotation {poses['rotation_error_deg_median']:.3f} deg  "
+            f"ATE {poses['ate_percent']:.3f} %  focal {100 * (focal / gt_cams.frames[0].K[0, 0] - 1):+.2f} %")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("images", type=Path, help="SfM images (OUT/work/frames/sfm of a cvd process run)")
+    ap.add_argument("gt", type=Path, help="ground-truth result folder of the same clip (cvd synth)")
+    ap.add_argument("--matching", nargs="+", default=["exhaustive", "window20", "window10"])
+    ap.add_argument("--work", type=Path, default=Path("runs/sfm_matching"))
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    pycolmap.logging.minloglevel = pycolmap.logging.WARNING
+    for matching in args.matching:
+        print(run(args.images, ResultFolder(args.gt), matching, args.work / matching, args.threads), flush=True)
+
+
+if __name__ == "__main__":
+    main()

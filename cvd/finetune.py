@@ -512,8 +512,8 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         weight = torch.where(trusted, 1.0, cfg.prior_weight)
         log_target = torch.log(target.clamp_min(1e-3))
         N = len(clip.images)
-        guard = LossSpikeGuard(model, opt, *((resumed.get("lr_scale", 1.0), resumed.get("restarts", 0))
-                                             if resumed is not None else (1.0, 0)))
+        state = resumed or {}
+        guard = LossSpikeGuard(model, opt, state.get("lr_scale", 1.0), state.get("restarts", 0))
         t_phase = time.perf_counter()
         bar = tqdm(total=steps, initial=done, desc="warm start", unit="step", disable=not progress)
         while done < steps:

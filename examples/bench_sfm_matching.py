@@ -22,6 +22,7 @@ import cv2  # noqa: F401  -- before pycolmap (see cvd/sfm.py)
 import numpy as np
 import pycolmap  # isort: skip
 
+from cvd.errors import CvdError
 from cvd.metrics import pose_metrics
 from cvd.result import ResultFolder
 
@@ -76,6 +77,12 @@ def main():
     ap.add_argument("--work", type=Path, default=Path("runs/sfm_matching"))
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    if not any(args.images.glob("*.jpg")):
+        ap.error(f"no .jpg images in {args.images} (pass OUT/work/frames/sfm of a cvd process run)")
+    try:
+        ResultFolder(args.gt).require()
+    except CvdError as e:
+        ap.error(str(e))
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING
     for matching in args.matching:
         print(run(args.images, ResultFolder(args.gt), matching, args.work / matching, args.threads), flush=True)

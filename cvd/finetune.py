@@ -66,7 +66,8 @@ class FinetuneConfig:
     triangulated pixels are trusted (parallax per pair, estimates per pixel,
     spread of their depths around the median, largest pair gap used); far_sigma_px: flow noise (pixels
     of the flow) behind the far-field bound on untrusted pixels (0: off), which keeps them at least as
-    far as their flow allows, up to far_max_ratio x the frame's median triangulated depth (see
+    far as their flow allows (the least-squares inverse depth plus far_sigmas standard deviations),
+    up to far_max_ratio x the frame's median triangulated depth (see
     :func:`far_field_bound`); prior_weight: warm-start weight of prior pixels;
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
@@ -94,6 +95,7 @@ class FinetuneConfig:
     min_views: int = 2
     max_spread: float = 0.1
     far_sigma_px: float = 0.2
+    far_sigmas: float = 2.0
     far_max_ratio: float = 20.0
     prior_weight: float = 0.1
     anchor_weight: float = 0.0
@@ -113,10 +115,10 @@ class FinetuneConfig:
             raise CvdError("finetune.epochs and warm_start_steps must be >= 0, batch sizes >= 1")
         if self.precision not in PRECISIONS:
             raise CvdError(f"finetune.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.far_sigma_px < 0 or self.far_max_ratio <= FAR_MIN_RATIO:
-            raise CvdError(f"finetune.far_sigma_px must be >= 0 (0: off) and finetune.far_max_ratio above "
-                           f"{FAR_MIN_RATIO:g}, got {self.far_sigma_px} and {self.far_max_ratio}",
-                           hint="the defaults are far_sigma_px = 0.2 and far_max_ratio = 20")
+        if self.far_sigma_px < 0 or self.far_sigmas < 0 or self.far_max_ratio <= FAR_MIN_RATIO:
+            raise CvdError(f"finetune.far_sigma_px and far_sigmas must be >= 0 and finetune.far_max_ratio above "
+                           f"{FAR_MIN_RATIO:g}, got {self.far_sigma_px}, {self.far_sigmas} and {self.far_max_ratio}",
+                           hint="the defaults are far_sigma_px = 0.2, far_sigmas = 2 and far_max_ratio = 20")
 
 
 @dataclass
@@ -297,7 +299,6 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     return target, trusted
 
 
-FAR_SIGMAS = 2.0  # the far-field bound is the depth at the inverse depth estimate plus this many sigmas
 FAR_MIN_PAIRS = 3  # pair directions a pixel needs for the bound (and for its own noise estimate)
 # The bound acts only beyond this multiple of the frame's median triangulated depth: nearer
 # untrusted pixels (depth edges, blur) keep the fitted prior. On the shaky rendered room (seed
@@ -312,7 +313,7 @@ def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig) -> torch.Tensor | No
 
     Distant points (sky, the end of a street) have too little parallax to triangulate, but
     their flow still says how far they are at least: the joint least-squares inverse depth over
-    every pair (:func:`cvd.geometry.inverse_depth_normal_terms`) plus ``FAR_SIGMAS`` standard
+    every pair (:func:`cvd.geometry.inverse_depth_normal_terms`) plus ``far_sigmas`` standard
     deviations is an upper bound on the inverse depth. The flow noise behind the standard
     deviation is the pixel's own residual per pair, at least ``far_sigma_px``. Pixels seen in
     fewer than ``FAR_MIN_PAIRS`` pair directions get 0 (no bound); pixels whose bound on the
@@ -331,7 +332,7 @@ def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig) -> torch.Tensor | No
     bb = bb.clamp_min(1e-12)
     residual = ((aa - ab**2 / bb).clamp_min(0) / (n - 1).clamp_min(1)).sqrt()
     sigma = torch.maximum(residual, torch.tensor(cfg.far_sigma_px * clip.flow_scale))
-    upper = ab / bb + FAR_SIGMAS * sigma / bb.sqrt()
+    upper = ab / bb + cfg.far_sigmas * sigma / bb.sqrt()
     bound = torch.where(upper > 0, 1.0 / upper.clamp_min(1e-12), torch.full_like(upper, float("inf")))
     return torch.where(n >= FAR_MIN_PAIRS, bound, 0.0)
 

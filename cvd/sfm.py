@@ -55,6 +55,13 @@ CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL",
 # and 632), where mapping again cost 22-33 s; at 1.4 px (street 623) SIMPLE_PINHOLE's was 4 % lower.
 AUTO_CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE")
 NEGLIGIBLE_DISTORTION_PX = 1.0
+# GLOMAP's global positioning and bundle adjustment cost grows with the
+# number of tracks, and by default it keeps every one. Keeping the longest tracks until each
+# frame sees 600 of them (60 frames, 640x360, 2 cores) mapped the textured street 643 in 24.7 s
+# instead of 85.6 s with the same poses (median rotation error 0.0068 deg both, ATE 0.015 % and
+# 0.017 %); room 641 took 17.4 s instead of 47.8 s, and orbit 642 7.0 s instead of 8.0 s, with poses
+# as good (see docs/pipeline.md).
+DEFAULT_TRACKS_PER_VIEW = 600
 
 
 @dataclass
@@ -75,7 +82,9 @@ class SfmConfig:
     real fox capture; max_interpolated_run:
     longest run of interior unregistered frames given interpolated poses; max_pose_jump: a
     frame whose camera centre is more than this many median steps off its neighbours' path is
-    treated as unregistered (0: off; see :func:`pose_outliers`)."""
+    treated as unregistered (0: off; see :func:`pose_outliers`); tracks_per_view: the global
+    mapper keeps the longest tracks until each frame sees this many (0: all tracks; see
+    DEFAULT_TRACKS_PER_VIEW)."""
 
     camera_model: str = "auto"
     intrinsics: tuple[float, float, float, float] | None = None
@@ -91,6 +100,7 @@ class SfmConfig:
     max_homography_inliers: float = 0.97
     max_interpolated_run: int = 5
     max_pose_jump: float = 10.0
+    tracks_per_view: int = DEFAULT_TRACKS_PER_VIEW
 
 
 @dataclass
@@ -124,6 +134,8 @@ def _validate(cfg: SfmConfig) -> None:
         raise CvdError(f"unknown matching {cfg.matching!r}", hint=f"choose one of {', '.join(MATCHING)}")
     if cfg.camera_model not in CAMERA_MODELS:
         raise CvdError(f"unsupported camera model {cfg.camera_model!r}", hint=f"choose one of {', '.join(CAMERA_MODELS)}")
+    if cfg.tracks_per_view < 0:
+        raise CvdError(f"sfm.tracks_per_view must be >= 0 (0: keep all tracks), got {cfg.tracks_per_view}")
     if cfg.mask_dir is not None and not Path(cfg.mask_dir).is_dir():
         raise CvdError(f"mask folder not found: {cfg.mask_dir}", hint="pass a folder of masks named like the frames")
 
@@ -265,6 +277,8 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
         return pycolmap.incremental_mapping(db, images, out, opts)
     opts = pycolmap.GlobalPipelineOptions()
     opts.num_threads = threads
+    if cfg.tracks_per_view > 0:
+        opts.mapper.track_required_tracks_per_view = cfg.tracks_per_view
     if fixed_intrinsics:
         opts.mapper.bundle_adjustment.refine_focal_length = False
         opts.mapper.bundle_adjustment.refine_extra_params = False

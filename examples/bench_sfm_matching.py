@@ -1,14 +1,16 @@
-"""Exhaustive against sequential feature matching, timed, with the pose accuracy of one global mapping.
+"""Exhaustive against sequential feature matching and GLOMAP's track budget, timed, with the pose accuracy.
 
     cvd synth runs/sfm_bench/gt --scene orbit --frames 60 --size 640x360 --seed 622
     cvd process runs/sfm_bench/gt/frames --out runs/sfm_bench/out --stop-after frames
     python examples/bench_sfm_matching.py runs/sfm_bench/out/work/frames/sfm runs/sfm_bench/gt
+    python examples/bench_sfm_matching.py IMAGES GT --matching window20 --tracks-per-view 0 300 600
 
 For each matching (``exhaustive``, ``window20``, ``window10``: sequential with that window plus
 pairs at gaps 2^k, as the sfm stage runs it) the SfM images are matched into a fresh COLMAP
-database and mapped once with GLOMAP and a SIMPLE_RADIAL camera. Prints the seconds of feature
-extraction, matching and mapping, and the median relative rotation error, ATE (percent of the
-trajectory) and focal length error against the ground truth.
+database, which is then mapped with GLOMAP and a SIMPLE_RADIAL camera once per track budget
+(``sfm.tracks_per_view``; 0 keeps every track). Prints the seconds of feature extraction,
+matching and mapping, and the median relative rotation error, ATE (percent of the trajectory)
+and focal length error against the ground truth.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import shutil
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2  # noqa: F401  -- before pycolmap (see cvd/sfm.py)
@@ -27,7 +30,7 @@ from cvd.metrics import pose_metrics
 from cvd.result import ResultFolder
 
 
-def run(images: Path, gt: ResultFolder, matching: str, work: Path, threads: int) -> str:
+def run(images: Path, gt: ResultFolder, matching: str, budgets: list[int], work: Path, threads: int) -> Iterator[str]:
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     db = work / "database.db"
@@ -51,11 +54,22 @@ def run(images: Path, gt: ResultFolder, matching: str, work: Path, threads: int)
         pairing.quadratic_overlap = True
         pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu)
     t2 = time.perf_counter()
-    mapping = pycolmap.GlobalPipelineOptions()
-    mapping.num_threads = threads
-    (work / "sparse").mkdir()
-    recs = pycolmap.global_mapping(db, images, work / "sparse", mapping)
-    t3 = time.perf_counter()
+    for budget in budgets:
+        mapping = pycolmap.GlobalPipelineOptions()
+        mapping.num_threads = threads
+        if budget > 0:
+            mapping.mapper.track_required_tracks_per_view = budget
+        sparse, copy = work / f"sparse_tracks{budget}", work / f"database_tracks{budget}.db"
+        sparse.mkdir()
+        shutil.copy(db, copy)  # each mapping starts from the same matches
+        t3 = time.perf_counter()
+        recs = pycolmap.global_mapping(copy, images, sparse, mapping)
+        t4 = time.perf_counter()
+        yield (f"{matching:10s} extract {t1 - t0:5.1f} s  match {t2 - t1:5.1f} s  tracks/view {budget or 'all':>4}  "
+               f"map {t4 - t3:5.1f} s  {_accuracy(recs, names, gt)}")
+
+
+def _accuracy(recs: dict, names: list[str], gt: ResultFolder) -> str:
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
     gt_cams = gt.read_cameras()
@@ -64,9 +78,8 @@ def run(images: Path, gt: ResultFolder, matching: str, work: Path, threads: int)
     poses = pose_metrics(pred, gt_cams.poses()[keep])
     cam = next(iter(rec.cameras.values()))
     focal = cam.params[0] * gt_cams.width / cam.width
-    return (f"{matching:10s} extract {t1 - t0:5.1f} s  match {t2 - t1:5.1f} s  map {t3 - t2:5.1f} s  "
-            f"registered {len(keep)}/{len(names)}  rotation {poses['rotation_error_deg_median']:.3f} deg  "
-            f"ATE {poses['ate_percent']:.3f} %  focal {100 * (focal / gt_cams.frames[0].K[0, 0] - 1):+.2f} %")
+    return (f"registered {len(keep)}/{len(names)}  rotation {poses['rotation_error_deg_median']:.4f} deg  "
+            f"ATE {poses['ate_percent']:.4f} %  focal {100 * (focal / gt_cams.frames[0].K[0, 0] - 1):+.2f} %")
 
 
 def main():
@@ -74,6 +87,8 @@ def main():
     ap.add_argument("images", type=Path, help="SfM images (OUT/work/frames/sfm of a cvd process run)")
     ap.add_argument("gt", type=Path, help="ground-truth result folder of the same clip (cvd synth)")
     ap.add_argument("--matching", nargs="+", default=["exhaustive", "window20", "window10"])
+    ap.add_argument("--tracks-per-view", type=int, nargs="+", default=[600], metavar="N",
+                    help="GLOMAP track budgets to map with (0: every track; the sfm stage's default is 600)")
     ap.add_argument("--work", type=Path, default=Path("runs/sfm_matching"))
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -84,8 +99,11 @@ def main():
     except CvdError as e:
         ap.error(str(e))
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING
+    if min(args.tracks_per_view) < 0:
+        ap.error("--tracks-per-view must be >= 0 (0: every track)")
     for matching in args.matching:
-        print(run(args.images, ResultFolder(args.gt), matching, args.work / matching, args.threads), flush=True)
+        for line in run(args.images, ResultFolder(args.gt), matching, args.tracks_per_view, args.work / matching, args.threads):
+            print(line, flush=True)
 
 
 if __name__ == "__main__":

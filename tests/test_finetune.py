@@ -129,7 +129,7 @@ def test_far_field_target_keeps_the_prior_as_far_as_its_scale_says(street_gt):
         assert (affine[sky[k]] < 0.9 * ratio * prior[k][sky[k]]).float().mean() > 0.9  # the cap the rule lifts
 
 
-@pytest.mark.parametrize("bad", [{"far_sigma_px": -0.1}, {"far_max_ratio": 1.5}])
+@pytest.mark.parametrize("bad", [{"far_sigma_px": -0.1}, {"far_sigmas": -1.0}, {"far_max_ratio": 1.5}])
 def test_far_field_settings_are_checked(bad):
     with pytest.raises(CvdError, match="far_"):
         FinetuneConfig(**bad).validate()

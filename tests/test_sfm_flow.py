@@ -159,6 +159,11 @@ def test_process_bad_inputs(tmp_path, room_run):
         cfg = ProcessConfig()
         cfg.sfm.mask_dir = tmp_path / "no_masks"
         process(gt.frames_dir, tmp_path / "o2", cfg, stop_after="sfm", progress=False)
+    with pytest.raises(CvdError, match="tracks_per_view"):
+        cfg = ProcessConfig()
+        cfg.sfm.tracks_per_view = -1
+        process(gt.frames_dir, tmp_path / "o3", cfg, stop_after="sfm", progress=False)
+    assert not (tmp_path / "o3" / "report.json").exists()
 
 
 def test_real_short_clip_finishes_or_stops_cleanly(tmp_path):

@@ -1,18 +1,22 @@
-"""The fine-tuning working set: model, gradients, optimiser state and one batch of activations.
+"""One fine-tuning step: its working set (model, gradients, optimiser state, activations) and its time.
 
-    python examples/bench_finetune_memory.py                     # default preset (half resolution)
-    python examples/bench_finetune_memory.py --resolution 1.0 --precision fp32   # paper preset
+    python examples/bench_finetune_step.py                     # default preset (half resolution)
+    python examples/bench_finetune_step.py --resolution 1.0 --precision fp32   # paper preset
+    python examples/bench_finetune_step.py --pairs 1           # about a warm-start step of 2 frames
 
 Model, gradient and Adam-state sizes are counted from the tensors; the activations of one
 optimiser step (``--pairs`` pairs of 384x216 depth frames at ``--resolution``, both directions,
 their frames sharing one forward pass) are measured as the rise of peak resident memory over
-the same process before the step.
+the same process before the step. The step time is the median of ``--steps`` timed steps after
+three untimed ones.
 """
 
 from __future__ import annotations
 
 import argparse
 import resource
+import statistics
+import time
 
 import torch
 
@@ -31,6 +35,7 @@ def main():
     ap.add_argument("--resolution", type=float, default=0.5)
     ap.add_argument("--pairs", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=20, help="timed steps (default: 20)")
     ap.add_argument("--precision", choices=PRECISIONS, default="auto", help="as finetune.precision (default: auto)")
     args = ap.parse_args()
     dtype = autocast_dtype(args.precision, torch.device("cpu"))
@@ -48,14 +53,21 @@ def main():
     mask = torch.ones(2 * args.pairs, H, W, dtype=torch.bool)
     src = torch.arange(2 * args.pairs) % frames
     dst = (src + 1) % frames
-    base = peak_mb()
-    for _ in range(3):  # the first steps allocate Adam's state and the allocator's pools
+
+    def step() -> float:
+        t0 = time.perf_counter()
         depth = network_depth(model, images, 1.0, dtype)
         s, d, _ = geometric_pair_losses(depth[src], depth[dst], flow, mask, K, K, T, 2.0)
         opt.zero_grad()
         (s + 0.1 * d).mean().backward()
         opt.step()
+        return time.perf_counter() - t0
+
+    base = peak_mb()
+    for _ in range(3):  # the first steps allocate Adam's state and the allocator's pools
+        step()
     step_mb = peak_mb() - base
+    seconds = statistics.median(step() for _ in range(max(1, args.steps)))
     n = sum(p.numel() for p in model.parameters())
     model_mb = n * 4 / 2**20
     adam_mb = sum(v.numel() * v.element_size() for st in opt.state.values() for v in st.values() if torch.is_tensor(v)) / 2**20
@@ -64,6 +76,7 @@ def main():
     print(f"model {model_mb:.1f} MB, gradients {model_mb:.1f} MB, Adam state {adam_mb:.1f} MB ({n:,} parameters)")
     print(f"one optimiser step raises peak resident memory by {step_mb:.0f} MB (activations, gradients, Adam state, "
           f"allocator pools) over {base:.0f} MB before it")
+    print(f"one step takes {seconds:.3f} s (median of {max(1, args.steps)}, {args.threads} threads)")
 
 
 if __name__ == "__main__":

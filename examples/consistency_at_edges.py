@@ -1,0 +1,74 @@
+"""How much of a result's multi-view consistency error lies at depth edges.
+
+    python examples/consistency_at_edges.py runs/s11b_accept/orbit_642_60f/default runs/s11b_accept/orbit_642_60f/gt
+
+Scores the result like ``cvd eval`` (one depth scale per sequence, ground-truth poses and
+visibility), then splits each gap's pixels by whether they lie within ``--band`` pixels of a
+depth edge of the ground truth in the source frame (a log-depth Sobel gradient above
+``--edge``), and prints the share of pixels and of the error there, and the mean error on
+each side, with AbsRel near and away from the edges.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from cvd import geometry, metrics
+from cvd.errors import CvdError
+from cvd.result import ResultFolder
+
+
+def edge_masks(gt: list[np.ndarray], edge: float, band: int) -> np.ndarray:
+    """(N, H, W) pixels within ``band`` pixels of a ground-truth depth edge."""
+    out = []
+    for depth in gt:
+        log = np.log(np.maximum(depth, 1e-6)).astype(np.float32)
+        grad = np.hypot(cv2.Sobel(log, cv2.CV_32F, 1, 0), cv2.Sobel(log, cv2.CV_32F, 0, 1))
+        out.append(cv2.dilate((grad > edge).astype(np.uint8), np.ones((2 * band + 1, 2 * band + 1), np.uint8)) > 0)
+    return np.stack(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("result", type=Path, help="a cvd process result folder")
+    ap.add_argument("gt", type=Path, help="the ground-truth folder of the same clip (cvd synth)")
+    ap.add_argument("--edge", type=float, default=0.5, help="log-depth gradient of an edge (default: 0.5)")
+    ap.add_argument("--band", type=int, default=7, help="pixels either side of an edge (default: 7)")
+    args = ap.parse_args()
+    try:
+        pred, gt = ResultFolder(args.result).require(), ResultFolder(args.gt).require()
+    except CvdError as e:
+        ap.error(str(e))
+    m = metrics._match(pred, gt)
+    scale = metrics.median_scale(m.pred_depth, m.gt_depth)
+    D = torch.from_numpy(np.stack(m.pred_depth).astype(np.float64)) * scale
+    G = torch.from_numpy(np.stack(m.gt_depth).astype(np.float64))
+    K, P = torch.from_numpy(m.K), torch.from_numpy(m.gt_poses)
+    near = torch.from_numpy(edge_masks(m.gt_depth, args.edge, args.band))
+    H, W = D.shape[-2:]
+    for gap in metrics.CONSISTENCY_GAPS:
+        i = torch.arange(0, len(D) - gap)
+        j = i + gap
+        rel = geometry.relative_pose(P[i], P[j])
+        _, _, visible = geometry.rigid_flow(G[i], G[j], K[i], K[j], rel, metrics.VISIBILITY_TOL)
+        uv, z = geometry.reproject(D[i], K[i], K[j], rel)
+        d_at = geometry.sample(D[j][:, None], uv)[:, 0]
+        ok_j = geometry.sample((D[j] > 0).double()[:, None], uv)[:, 0] > 0.999
+        ok = visible & (D[i] > 0) & geometry.in_image(uv, H, W) & ok_j & (d_at > 0)  # as cvd.metrics
+        err = (z - d_at).abs() / d_at.clamp_min(1e-12)
+        e = near[i]
+        print(f"gap {gap:2d}: error {err[ok].mean():.4f}; near edges {float((ok & e).sum() / ok.sum()):.0%} of the "
+              f"pixels with {float(err[ok & e].sum() / err[ok].sum()):.0%} of the error (mean {err[ok & e].mean():.4f}, "
+              f"elsewhere {err[ok & ~e].mean():.4f})")
+    valid = G > 0
+    abs_rel = (D - G).abs() / G.clamp_min(1e-12)
+    print(f"AbsRel near edges {abs_rel[valid & near].mean():.4f}, elsewhere {abs_rel[valid & ~near].mean():.4f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,9 +1,8 @@
 """Stage 2: structure from motion with COLMAP (pycolmap).
 
 SIFT features with one shared camera; exhaustive matching for short clips, else
-sequential matching with quadratic overlap for long-range (loop-closing) links
-(COLMAP's vocabulary-tree loop detection needs a tree that cannot be downloaded
-here); incremental mapping with a fallback to global mapping; a check that the
+sequential matching within a sliding window (COLMAP's vocabulary-tree loop detection
+needs a tree that cannot be downloaded here); incremental mapping with a fallback to global mapping; a check that the
 camera does not only rotate; undistortion to a pinhole camera at depth resolution.
 
 The reconstruction is scaled so that the median depth of the sparse points over
@@ -43,6 +42,10 @@ MAPPERS = ("incremental", "global")
 # asked for: with the camera held fixed, pycolmap 4.2.1's incremental mapper registered 4 of the
 # 60 frames of orbit 502, the global mapper all 60 (0.04 deg).
 MATCHING = ("auto", "exhaustive", "sequential")
+# Sequential matching is a plain sliding window. COLMAP's quadratic overlap (pairs at gaps 2^k
+# only, 297 pairs for 60 frames) made GLOMAP fail on the rendered orbit 502: 2.6 deg median
+# rotation error and a focal length 15 % low, against 0.02 deg with a window of 20 (990 pairs)
+# or exhaustive matching; adding the 2^k pairs to the window brought the failure back (2.4 deg).
 CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 # "auto" maps with each of these and keeps the reconstruction with the lower reprojection error
 # (among those registering enough frames): on a rendered orbit clip SIMPLE_RADIAL traded focal
@@ -71,7 +74,7 @@ class SfmConfig:
     ``fx, fy, cx, cy`` in input-frame pixels (then kept fixed); mapper:
     "global" (GLOMAP) or "incremental"; fallback_global: retry with the other mapper when
     fewer than ``fallback_below`` of the frames register; matching: "exhaustive"
-    (all pairs), "sequential" (window ``overlap`` plus pairs at gaps 2^k) or
+    (all pairs), "sequential" (each frame with the next ``overlap`` frames) or
     "auto" (exhaustive up to ``exhaustive_max_frames`` frames, where a window of ``overlap``
     covers most pairs anyway; with the global mapper a window of 20 was as accurate as exhaustive
     matching on the rendered 60-frame clips at a quarter of its time, see docs/pipeline.md); mask_dir: black = ignore (moving objects); min_registered:
@@ -316,7 +319,7 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = cfg.overlap
-        pairing.quadratic_overlap = True
+        pairing.quadratic_overlap = False  # see MATCHING
         pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
     homography_fraction = _check_parallax(db, cfg, root)
 

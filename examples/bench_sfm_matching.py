@@ -5,8 +5,9 @@
     python examples/bench_sfm_matching.py runs/sfm_bench/out/work/frames/sfm runs/sfm_bench/gt
     python examples/bench_sfm_matching.py IMAGES GT --matching window20 --tracks-per-view 0 300 600
 
-For each matching (``exhaustive``, ``window20``, ``window10``: sequential with that window plus
-pairs at gaps 2^k, as the sfm stage runs it) the SfM images are matched into a fresh COLMAP
+For each matching (``exhaustive``; ``windowN``: each frame with the next N, as the sfm stage
+runs it; ``quadraticN``: COLMAP's quadratic overlap, only the pairs at gaps 2^k for k < N, which
+the stage used until it failed on orbit 502; ``bothN``: the two together) the SfM images are matched into a fresh COLMAP
 database, which is then mapped with GLOMAP and a SIMPLE_RADIAL camera once per track budget
 (``sfm.tracks_per_view``; 0 keeps every track). Prints the seconds of feature extraction,
 matching and mapping, and the median relative rotation error, ATE (percent of the trajectory)
@@ -30,6 +31,9 @@ from cvd.metrics import pose_metrics
 from cvd.result import ResultFolder
 
 
+SEQUENTIAL = {"window": (False,), "quadratic": (True,), "both": (False, True)}  # COLMAP's quadratic_overlap per pass
+
+
 def run(images: Path, gt: ResultFolder, matching: str, budgets: list[int], work: Path, threads: int) -> Iterator[str]:
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
@@ -49,10 +53,12 @@ def run(images: Path, gt: ResultFolder, matching: str, budgets: list[int], work:
     if matching == "exhaustive":
         pycolmap.match_exhaustive(db, matching_options=options, device=pycolmap.Device.cpu)
     else:
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = int(matching.removeprefix("window"))
-        pairing.quadratic_overlap = True
-        pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu)
+        kind = matching.rstrip("0123456789")
+        for quadratic in SEQUENTIAL[kind]:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = int(matching.removeprefix(kind))
+            pairing.quadratic_overlap = quadratic
+            pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu)
     t2 = time.perf_counter()
     for budget in budgets:
         mapping = pycolmap.GlobalPipelineOptions()
@@ -86,7 +92,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("images", type=Path, help="SfM images (OUT/work/frames/sfm of a cvd process run)")
     ap.add_argument("gt", type=Path, help="ground-truth result folder of the same clip (cvd synth)")
-    ap.add_argument("--matching", nargs="+", default=["exhaustive", "window20", "window10"])
+    ap.add_argument("--matching", nargs="+", default=["exhaustive", "window20", "quadratic20"],
+                    help="exhaustive, windowN, quadraticN or bothN (default: exhaustive window20 quadratic20)")
     ap.add_argument("--tracks-per-view", type=int, nargs="+", default=[600], metavar="N",
                     help="GLOMAP track budgets to map with (0: every track; the sfm stage's default is 600)")
     ap.add_argument("--work", type=Path, default=Path("runs/sfm_matching"))
@@ -99,6 +106,10 @@ def main():
     except CvdError as e:
         ap.error(str(e))
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING
+    for matching in args.matching:
+        kind = matching.rstrip("0123456789")
+        if matching != "exhaustive" and (kind not in SEQUENTIAL or kind == matching):
+            ap.error(f"unknown matching {matching!r}: exhaustive, windowN, quadraticN or bothN")
     if min(args.tracks_per_view) < 0:
         ap.error("--tracks-per-view must be >= 0 (0: every track)")
     for matching in args.matching:

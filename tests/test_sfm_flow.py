@@ -39,6 +39,17 @@ def test_poses_are_accurate(room_run):
     assert m["ate_percent"] < 1.0
 
 
+def test_sequential_matching_gives_accurate_poses(room_run, tmp_path):
+    gt, _ = room_run
+    cfg = ProcessConfig()
+    cfg.sfm.matching, cfg.sfm.overlap = "sequential", 5  # a window of 5 on the 24 frames
+    result = process(gt.frames_dir, tmp_path / "out", cfg, stop_after="sfm", progress=False)
+    assert result.report["stages"]["sfm"]["registered"] == 24
+    m = pose_metrics(*_poses(gt, result.out))
+    assert m["rotation_error_deg_median"] < 0.5
+    assert m["ate_percent"] < 1.0
+
+
 def test_distortion_shift_is_the_corner_displacement():
     import pycolmap  # cvd.sfm, imported above, has loaded cv2 first
 

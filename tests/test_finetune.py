@@ -111,6 +111,19 @@ def test_far_field_bound_is_a_lower_bound_that_reaches_the_sky(street_gt):
     assert far_field_bound(clip, FinetuneConfig(far_sigma_px=0)) is None
 
 
+def test_far_field_estimate_without_sigmas_finds_the_sky(street_gt):
+    """far_sigmas = 0 takes the least-squares inverse depth itself: with exact flow it is the
+    true depth, also at 350 m, where the default 2-sigma bound stays far nearer."""
+    clip, depth = street_gt
+    estimate = far_field_bound(clip, FinetuneConfig(far_sigmas=0.0))
+    bound = far_field_bound(clip, FinetuneConfig())
+    sky = (estimate > 0) & (depth > 300)
+    assert sky.float().mean() > 0.05
+    ratio = (estimate[sky].clamp_max(1e4) / depth[sky]).median()
+    assert 0.9 < ratio < 1.1
+    assert bound[sky].median() < 0.8 * estimate[sky].clamp_max(1e4).median()
+
+
 def test_far_field_target_keeps_the_prior_as_far_as_its_scale_says(street_gt):
     """An expanding prior (depth^1.2) makes the disparity fit's shift positive, which caps the
     fitted prior's depth at 1 / shift; where the prior, scaled by its median ratio to the

@@ -396,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="COLMAP mapper; the other one is tried when too few frames register (default: global)")
     g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default=None,
                    help="feature matching: all pairs, or a sliding window of frames; auto = exhaustive "
-                        "up to 24 frames, else a window of 20 (default: auto)")
+                        "up to 24 frames, else a window of 10 (default: auto)")
     g.add_argument("--mask-dir", type=Path, default=None,
                    help="masks named like the frames (black = ignore, e.g. moving people)")
     g = p.add_argument_group("pairs and flow")

@@ -46,6 +46,8 @@ MATCHING = ("auto", "exhaustive", "sequential")
 # only, 297 pairs for 60 frames) made GLOMAP fail on the rendered orbit 502: 2.6 deg median
 # rotation error and a focal length 15 % low, against 0.02 deg with a window of 20 (990 pairs)
 # or exhaustive matching; adding the 2^k pairs to the window brought the failure back (2.4 deg).
+# A window of 10 (COLMAP's default size, 545 pairs) mapped orbit 502, orbit 652, room 651 and
+# street 653 as accurately as one of 20 with 4-9 s less matching (docs/pipeline.md).
 CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 # "auto" maps with each of these and keeps the reconstruction with the lower reprojection error
 # (among those registering enough frames): on a rendered orbit clip SIMPLE_RADIAL traded focal
@@ -76,7 +78,7 @@ class SfmConfig:
     fewer than ``fallback_below`` of the frames register; matching: "exhaustive"
     (all pairs), "sequential" (each frame with the next ``overlap`` frames) or
     "auto" (exhaustive up to ``exhaustive_max_frames`` frames, where a window of ``overlap``
-    covers most pairs anyway; with the global mapper a window of 20 was as accurate as exhaustive
+    covers most pairs anyway; with the global mapper a window was as accurate as exhaustive
     matching on the rendered 60-frame clips at a quarter of its time, see docs/pipeline.md); mask_dir: black = ignore (moving objects); min_registered:
     fraction below which the stage fails with exit code 3; max_homography_inliers:
     median fraction of a pair's verified matches that one homography explains,
@@ -96,7 +98,7 @@ class SfmConfig:
     exhaustive_max_frames: int = 24
     fallback_global: bool = True
     fallback_below: float = 0.9
-    overlap: int = 20
+    overlap: int = 10
     max_features: int = 4096
     mask_dir: Path | None = None
     min_registered: float = 0.5

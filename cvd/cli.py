@@ -48,7 +48,7 @@ def _cmd_eval(args) -> int:
     metrics = evaluate(args.pred, args.gt)
     if args.json:
         write_json_atomic(Path(args.json), metrics)
-    print(format_table(metrics))
+    print(format_table(metrics, by_depth=args.by_depth))
     return 0
 
 
@@ -278,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("pred", type=Path, help="result folder to evaluate")
     p.add_argument("gt", type=Path, help="ground-truth result folder (e.g. written by cvd synth)")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics as JSON")
+    p.add_argument("--by-depth", action="store_true",
+                   help="also print the error per ground-truth depth band (0-2 m, 2-4 m, ... >= 256 m): the share of "
+                        "pixels, of delta1's misses and of AbsRel each holds, and whether it comes out too near or too far")
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("train-prior", help="train a depth prior (PyD-Net by default)",

@@ -70,6 +70,31 @@ def depth_metrics(preds: list[np.ndarray], gts: list[np.ndarray]) -> dict:
             "coverage": coverage, "abs_rel_by_frame": by_frame}
 
 
+def depth_bands(preds: list[np.ndarray], gts: list[np.ndarray], scale: float, first: float = 2.0,
+                bands: int = 9) -> list[dict]:
+    """Where the error lies by distance: the valid pixels of all frames binned by ground-truth
+    depth, in bands ``[0, first)``, doubling from there, the last one open-ended.
+
+    Per non-empty band: its edges ``lo``/``hi`` (metres, ``hi`` None for the last), ``share`` of
+    the pixels, ``outside`` (share of *all* pixels that lie in the band outside 1.25x: what
+    delta1 misses there), ``abs_rel``, ``abs_rel_part`` (the band's part of the whole AbsRel)
+    and ``median_ratio`` of scaled prediction to truth (below 1: too near)."""
+    p_all = np.concatenate([(p * scale)[_valid(p, g)] for p, g in zip(preds, gts)])
+    g_all = np.concatenate([g[_valid(p, g)] for p, g in zip(preds, gts)])
+    rel = np.abs(p_all - g_all) / g_all
+    outside = np.maximum(p_all / g_all, g_all / p_all) >= 1.25
+    edges = [0.0] + [first * 2.0**k for k in range(bands - 1)] + [np.inf]
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        band = (g_all >= lo) & (g_all < hi)
+        if band.any():
+            rows.append({"lo": lo, "hi": float(hi) if np.isfinite(hi) else None, "share": float(band.mean()),
+                         "outside": float(np.mean(outside & band)), "abs_rel": float(rel[band].mean()),
+                         "abs_rel_part": float(rel[band].sum() / len(g_all)),
+                         "median_ratio": float(np.median(p_all[band] / g_all[band]))})
+    return rows
+
+
 def consistency_error(
     preds: list[np.ndarray],
     gts: list[np.ndarray],
@@ -216,6 +241,7 @@ def evaluate(pred_dir, gt_dir) -> dict:
     pred, gt = ResultFolder(pred_dir).require(), ResultFolder(gt_dir).require()
     m = _match(pred, gt)
     depth = depth_metrics(m.pred_depth, m.gt_depth)
+    depth["by_depth"] = depth_bands(m.pred_depth, m.gt_depth, depth["scale"])
     scaled = [p * depth["scale"] for p in m.pred_depth]
     consistency = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses)
     n_gt = len(gt.read_cameras().frames)
@@ -225,8 +251,9 @@ def evaluate(pred_dir, gt_dir) -> dict:
     return {"frames": len(m.pred_depth), "depth": depth, "consistency": consistency, "poses": poses}
 
 
-def format_table(metrics: dict) -> str:
-    """A short human-readable table of :func:`evaluate`'s output."""
+def format_table(metrics: dict, by_depth: bool = False) -> str:
+    """A short human-readable table of :func:`evaluate`'s output; ``by_depth`` adds the error per
+    ground-truth depth band (:func:`depth_bands`)."""
     d, c, p = metrics["depth"], metrics["consistency"], metrics["poses"]
     s = d["sequence"]
     lines = [
@@ -244,6 +271,12 @@ def format_table(metrics: dict) -> str:
     if "ate" in p:
         lines.append(f"rotation error (deg)    mean {p['rotation_error_deg_mean']:.3f}  median {p['rotation_error_deg_median']:.3f}")
         lines.append(f"ATE                     {p['ate']:.4g}  ({p['ate_percent']:.3f} % of extent)")
+    if by_depth:
+        lines.append("by ground-truth depth   pixels  outside 1.25x  abs_rel  of abs_rel  median ratio")
+        for b in d["by_depth"]:
+            name = f"{b['lo']:g}-{b['hi']:g} m" if b["hi"] is not None else f">= {b['lo']:g} m"
+            lines.append(f"  {name:<20s} {b['share']:7.1%} {b['outside']:14.1%} {b['abs_rel']:8.3f} "
+                         f"{b['abs_rel_part']:11.4f} {b['median_ratio']:13.3f}")
     return "\n".join(lines)
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cvd.metrics import evaluate, pose_metrics, umeyama
+from cvd.metrics import depth_bands, evaluate, pose_metrics, umeyama
 from cvd.result import copy_frames
 from cvd.synth.camera import rotation
 from tests.conftest import copy_result
@@ -34,6 +34,27 @@ def test_per_frame_scale_is_flicker(room_clip, tmp_path):
     assert m["depth"]["per_frame"]["abs_rel"] < 1e-6
     assert m["depth"]["sequence"]["abs_rel"] > 0.05
     assert m["consistency"]["mean"] > 0.05
+
+
+def test_error_by_depth_finds_the_band_that_is_wrong(room_clip, tmp_path):
+    """Halving the depth beyond 2 m shows there alone: those bands' AbsRel 0.5, all their
+    pixels outside 1.25x, median ratio 0.5; the nearer bands stay exact."""
+    gts = [room_clip.read_depth(f.name) for f in room_clip.read_cameras().frames]
+    preds = [np.where(g >= 2, g / 2, g) for g in gts]
+    bands = depth_bands(preds, gts, scale=1.0, first=1.0)
+    assert {1.0, 2.0} <= {b["lo"] for b in bands}  # empty bands are left out (no pixel nearer than 1 m)
+    assert sum(b["share"] for b in bands) == pytest.approx(1)
+    for b in bands:
+        if b["lo"] >= 2:
+            assert b["abs_rel"] == pytest.approx(0.5, rel=1e-4) and b["median_ratio"] == pytest.approx(0.5, rel=1e-4)
+            assert b["outside"] == pytest.approx(b["share"])
+        else:
+            assert b["abs_rel"] < 1e-6 and b["outside"] == 0 and b["median_ratio"] == pytest.approx(1)
+    far = sum(b["share"] for b in bands if b["lo"] >= 2)
+    assert sum(b["abs_rel_part"] for b in bands) == pytest.approx(0.5 * far, rel=1e-4)
+    m = evaluate(copy_result(room_clip, tmp_path / "far", depth_fn=lambda k, d: np.where(d >= 2, d / 2, d)).root,
+                 room_clip.root)
+    assert sum(b["abs_rel_part"] for b in m["depth"]["by_depth"]) == pytest.approx(m["depth"]["sequence"]["abs_rel"], rel=1e-4)
 
 
 def _random_sim3(rng):

@@ -420,7 +420,10 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
     root = stage.begin()
     logging.getLogger("pycolmap").setLevel(logging.WARNING)
     level = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = pycolmap.logging.WARNING  # COLMAP's INFO lines run to thousands per clip
+    # COLMAP's INFO lines run to thousands per clip, and its one warning per run ("less than 50 % of
+    # cameras have prior focal lengths") is the normal case without --intrinsics; the stage reports
+    # what matters (registered frames, reprojection error, camera model) itself
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     try:
         # a count, not COLMAP's -1: with -1 it warns about SIFT memory per thread, which frames this small do not need
         rec, mapper, diagnostics = _run_colmap(frames, cfg, root, threads if threads > 0 else os.cpu_count() or 1)

@@ -49,12 +49,19 @@ def median_scale(preds: list[np.ndarray], gts: list[np.ndarray]) -> float:
     return float(np.median(ratios))
 
 
-def depth_metrics(preds: list[np.ndarray], gts: list[np.ndarray]) -> dict:
-    """Errors after one scale per sequence, plus AbsRel/delta1 after per-frame scales and each
-    frame's AbsRel under the sequence scale (where flicker shows)."""
-    scale = median_scale(preds, gts)
+def pooled_depths(preds: list[np.ndarray], gts: list[np.ndarray], scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """1-D arrays of the scaled prediction and the ground truth over the valid pixels of all frames."""
     p_all = np.concatenate([(p * scale)[_valid(p, g)] for p, g in zip(preds, gts)])
     g_all = np.concatenate([g[_valid(p, g)] for p, g in zip(preds, gts)])
+    return p_all, g_all
+
+
+def depth_metrics(preds: list[np.ndarray], gts: list[np.ndarray]) -> dict:
+    """Errors after one scale per sequence (also per ground-truth depth band, :func:`depth_bands`),
+    plus AbsRel/delta1 after per-frame scales and each frame's AbsRel under the sequence scale
+    (where flicker shows)."""
+    scale = median_scale(preds, gts)
+    p_all, g_all = pooled_depths(preds, gts, scale)
     seq = depth_errors(p_all, g_all)
     pf_p, pf_g = [], []
     for p, g in zip(preds, gts):
@@ -67,20 +74,18 @@ def depth_metrics(preds: list[np.ndarray], gts: list[np.ndarray]) -> dict:
     by_frame = [float(np.mean(np.abs(p[m] * scale - g[m]) / g[m])) if m.any() else float("nan")
                 for p, g in zip(preds, gts) for m in [_valid(p, g)]]
     return {"scale": scale, "sequence": seq, "per_frame": {k: pf[k] for k in ("abs_rel", "delta1")},
-            "coverage": coverage, "abs_rel_by_frame": by_frame}
+            "coverage": coverage, "abs_rel_by_frame": by_frame, "by_depth": depth_bands(p_all, g_all)}
 
 
-def depth_bands(preds: list[np.ndarray], gts: list[np.ndarray], scale: float, first: float = 2.0,
-                bands: int = 9) -> list[dict]:
-    """Where the error lies by distance: the valid pixels of all frames binned by ground-truth
-    depth, in bands ``[0, first)``, doubling from there, the last one open-ended.
+def depth_bands(p_all: np.ndarray, g_all: np.ndarray, first: float = 2.0, bands: int = 9) -> list[dict]:
+    """Where the error lies by distance: already aligned, valid depths (1-D, as
+    :func:`pooled_depths` gives them) binned by ground-truth depth, in bands ``[0, first)``,
+    doubling from there, the last one open-ended.
 
     Per non-empty band: its edges ``lo``/``hi`` (metres, ``hi`` None for the last), ``share`` of
     the pixels, ``outside`` (share of *all* pixels that lie in the band outside 1.25x: what
     delta1 misses there), ``abs_rel``, ``abs_rel_part`` (the band's part of the whole AbsRel)
     and ``median_ratio`` of scaled prediction to truth (below 1: too near)."""
-    p_all = np.concatenate([(p * scale)[_valid(p, g)] for p, g in zip(preds, gts)])
-    g_all = np.concatenate([g[_valid(p, g)] for p, g in zip(preds, gts)])
     rel = np.abs(p_all - g_all) / g_all
     outside = np.maximum(p_all / g_all, g_all / p_all) >= 1.25
     edges = [0.0] + [first * 2.0**k for k in range(bands - 1)] + [np.inf]
@@ -95,6 +100,27 @@ def depth_bands(preds: list[np.ndarray], gts: list[np.ndarray], scale: float, fi
     return rows
 
 
+def pair_consistency(D_i: torch.Tensor, D_j: torch.Tensor, G_i: torch.Tensor, G_j: torch.Tensor,
+                     K_i: torch.Tensor, K_j: torch.Tensor, j_from_i: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel consistency error of (already scaled) predictions D for pairs (i, j).
+
+    Unproject D_i, move into j, project; where ground truth G says the point is visible in j,
+    the error is |z_i->j - D_j(p)| / D_j(p), D_j sampled bilinearly.
+
+    Args:
+        D_i, D_j, G_i, G_j: (B, H, W); K_i, K_j: (B, 3, 3); j_from_i: (B, 4, 4).
+    Returns:
+        error (B, H, W) and the (B, H, W) mask of the pixels it counts on.
+    """
+    H, W = D_i.shape[-2:]
+    _, _, visible = geometry.rigid_flow(G_i, G_j, K_i, K_j, j_from_i, VISIBILITY_TOL)
+    uv, z = geometry.reproject(D_i, K_i, K_j, j_from_i)
+    d_at = geometry.sample(D_j[:, None], uv)[:, 0]
+    ok_j = geometry.sample((D_j > 0).to(D_j.dtype)[:, None], uv)[:, 0] > 0.999
+    mask = visible & (D_i > 0) & geometry.in_image(uv, H, W) & ok_j & (d_at > 0)
+    return (z - d_at).abs() / d_at.clamp_min(1e-12), mask
+
+
 def consistency_error(
     preds: list[np.ndarray],
     gts: list[np.ndarray],
@@ -105,9 +131,7 @@ def consistency_error(
 ) -> dict:
     """Multi-view consistency of (already scaled) predicted depth.
 
-    For pairs (i, i+g): unproject prediction i with the reference cameras, move
-    into frame j, project; where ground truth says the point is visible in j,
-    take |z_i->j - d_j(p)| / d_j(p) with d_j the prediction, sampled bilinearly.
+    :func:`pair_consistency` over the pairs (i, i+g) for each gap g, with the reference cameras.
 
     Args:
         preds, gts: N arrays (H, W); K: (N, 3, 3); cam_from_world: (N, 4, 4).
@@ -119,19 +143,13 @@ def consistency_error(
     G = torch.from_numpy(np.stack(gts).astype(np.float64))
     Kt = torch.from_numpy(np.asarray(K, np.float64))
     Pt = torch.from_numpy(np.asarray(cam_from_world, np.float64))
-    H, W = D.shape[-2:]
     for g in gaps:
         s_sum, s_cnt = 0.0, 0
         for start in range(0, max(len(preds) - g, 0), chunk):
             i = torch.arange(start, min(start + chunk, len(preds) - g))
             j = i + g
-            dst_from_src = geometry.relative_pose(Pt[i], Pt[j])
-            _, _, visible = geometry.rigid_flow(G[i], G[j], Kt[i], Kt[j], dst_from_src, VISIBILITY_TOL)
-            uv, z = geometry.reproject(D[i], Kt[i], Kt[j], dst_from_src)
-            d_at = geometry.sample(D[j][:, None], uv)[:, 0]
-            ok_j = geometry.sample((D[j] > 0).double()[:, None], uv)[:, 0] > 0.999
-            m = visible & (D[i] > 0) & geometry.in_image(uv, H, W) & ok_j & (d_at > 0)
-            err = ((z - d_at).abs() / d_at.clamp_min(1e-12))[m]
+            err, m = pair_consistency(D[i], D[j], G[i], G[j], Kt[i], Kt[j], geometry.relative_pose(Pt[i], Pt[j]))
+            err = err[m]
             s_sum += float(err.sum())
             s_cnt += int(m.sum())
         if len(preds) > g:
@@ -241,7 +259,6 @@ def evaluate(pred_dir, gt_dir) -> dict:
     pred, gt = ResultFolder(pred_dir).require(), ResultFolder(gt_dir).require()
     m = _match(pred, gt)
     depth = depth_metrics(m.pred_depth, m.gt_depth)
-    depth["by_depth"] = depth_bands(m.pred_depth, m.gt_depth, depth["scale"])
     scaled = [p * depth["scale"] for p in m.pred_depth]
     consistency = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses)
     n_gt = len(gt.read_cameras().frames)

@@ -2,8 +2,9 @@
 
 SIFT features with one shared camera; exhaustive matching for short clips, else
 sequential matching within a sliding window (COLMAP's vocabulary-tree loop detection
-needs a tree that cannot be downloaded here); incremental mapping with a fallback to global mapping; a check that the
-camera does not only rotate; undistortion to a pinhole camera at depth resolution.
+needs a tree that cannot be downloaded here); global mapping (GLOMAP) with a fallback to
+incremental mapping; a check that the camera does not only rotate; undistortion to a
+pinhole camera at depth resolution.
 
 The reconstruction is scaled so that the median depth of the sparse points over
 all frames is 1; the prior's network units follow the same convention (median

@@ -40,6 +40,8 @@ def main() -> None:
     ap.add_argument("--edge", type=float, default=0.5, help="log-depth gradient of an edge (default: 0.5)")
     ap.add_argument("--band", type=int, default=7, help="pixels either side of an edge (default: 7)")
     args = ap.parse_args()
+    if args.band < 0:
+        ap.error("--band must be >= 0")
     try:
         pred, gt = ResultFolder(args.result).require(), ResultFolder(args.gt).require()
     except CvdError as e:
@@ -50,17 +52,10 @@ def main() -> None:
     G = torch.from_numpy(np.stack(m.gt_depth).astype(np.float64))
     K, P = torch.from_numpy(m.K), torch.from_numpy(m.gt_poses)
     near = torch.from_numpy(edge_masks(m.gt_depth, args.edge, args.band))
-    H, W = D.shape[-2:]
     for gap in metrics.CONSISTENCY_GAPS:
         i = torch.arange(0, len(D) - gap)
         j = i + gap
-        rel = geometry.relative_pose(P[i], P[j])
-        _, _, visible = geometry.rigid_flow(G[i], G[j], K[i], K[j], rel, metrics.VISIBILITY_TOL)
-        uv, z = geometry.reproject(D[i], K[i], K[j], rel)
-        d_at = geometry.sample(D[j][:, None], uv)[:, 0]
-        ok_j = geometry.sample((D[j] > 0).double()[:, None], uv)[:, 0] > 0.999
-        ok = visible & (D[i] > 0) & geometry.in_image(uv, H, W) & ok_j & (d_at > 0)  # as cvd.metrics
-        err = (z - d_at).abs() / d_at.clamp_min(1e-12)
+        err, ok = metrics.pair_consistency(D[i], D[j], G[i], G[j], K[i], K[j], geometry.relative_pose(P[i], P[j]))
         e = near[i]
         print(f"gap {gap:2d}: error {err[ok].mean():.4f}; near edges {float((ok & e).sum() / ok.sum()):.0%} of the "
               f"pixels with {float(err[ok & e].sum() / err[ok].sum()):.0%} of the error (mean {err[ok & e].mean():.4f}, "

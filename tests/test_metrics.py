@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cvd.metrics import depth_bands, evaluate, pose_metrics, umeyama
+from cvd.metrics import depth_bands, evaluate, pooled_depths, pose_metrics, umeyama
 from cvd.result import copy_frames
 from cvd.synth.camera import rotation
 from tests.conftest import copy_result
@@ -41,7 +41,7 @@ def test_error_by_depth_finds_the_band_that_is_wrong(room_clip, tmp_path):
     pixels outside 1.25x, median ratio 0.5; the nearer bands stay exact."""
     gts = [room_clip.read_depth(f.name) for f in room_clip.read_cameras().frames]
     preds = [np.where(g >= 2, g / 2, g) for g in gts]
-    bands = depth_bands(preds, gts, scale=1.0, first=1.0)
+    bands = depth_bands(*pooled_depths(preds, gts, 1.0), first=1.0)
     assert {1.0, 2.0} <= {b["lo"] for b in bands}  # empty bands are left out (no pixel nearer than 1 m)
     assert sum(b["share"] for b in bands) == pytest.approx(1)
     for b in bands:

@@ -50,17 +50,18 @@ MATCHING = ("auto", "exhaustive", "sequential")
 # A window of 10 (COLMAP's default size, 545 pairs) mapped orbit 502, orbit 652, room 651 and
 # street 653 as accurately as one of 20 with 4-9 s less matching (docs/pipeline.md).
 CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
-# "auto" maps with each of these and keeps the reconstruction with the lower reprojection error
-# (among those registering enough frames): on a rendered orbit clip SIMPLE_RADIAL traded focal
-# length for distortion (3 % low) where SIMPLE_PINHOLE was 0.4 % off, while on a short
-# low-parallax clip SIMPLE_PINHOLE drifted to 3.7x the focal length; in both the better model
-# had the lower reprojection error. SIMPLE_PINHOLE is mapped only when SIMPLE_RADIAL's distortion
-# moves some image corner by NEGLIGIBLE_DISTORTION_PX or more (orbit 502's k = -0.016: about 3 px).
-# Rendered clips without distortion (60 frames, 640x360, 2 cores): corner shifts of 0.06-0.6 px
-# gave the same reprojection error with either model to 0.005 px (rooms 621 and 631, orbits 622
-# and 632), where mapping again cost 22-33 s; at 1.4 px (street 623) SIMPLE_PINHOLE's was 4 % lower.
+# "auto" maps with SIMPLE_RADIAL, and with SIMPLE_PINHOLE only when that registers too few frames
+# or its distortion is implausible: it moves an image corner by more than MAX_PLAUSIBLE_DISTORTION
+# of the image diagonal (on the real dolphins clip, whose scene moves, SIMPLE_RADIAL's corner
+# moved 102 px of 1101). The mean reprojection error cannot choose between the two: with the room
+# 651 frames given a lens distortion of k = -0.05 (9 px at the corners), the SIMPLE_PINHOLE map's
+# error was only 1.4 % higher (0.3883 against 0.3828 px) and its rotation error 4x (0.289 against
+# 0.069 deg); at k = -0.02 0.3 % (0.146 against 0.091 deg). On clips without distortion
+# SIMPLE_RADIAL's spurious k cost little: orbit 502 0.013 against 0.020 deg; street 653's focal
+# length came out 1.6-2.3 % long against -0.75 %, at the same depth accuracy (AbsRel 0.091 and
+# 0.094 against 0.094), where mapping twice cost 26 s (docs/pipeline.md).
 AUTO_CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE")
-NEGLIGIBLE_DISTORTION_PX = 1.0
+MAX_PLAUSIBLE_DISTORTION = 0.05
 # GLOMAP's global positioning and bundle adjustment cost grows with the
 # number of tracks, and by default it keeps every one. Keeping the longest tracks until each
 # frame sees 600 of them (60 frames, 640x360, 2 cores) mapped the textured street 643 in 24.7 s
@@ -333,7 +334,7 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
     order = [first] + ([m for m in MAPPERS if m != first] if cfg.fallback_global else [])
     for model in models:
         if model != reader.camera_model:
-            _set_camera_model(db, model)
+            set_camera_model(db, model)
         for mapper in order:
             t0 = time.perf_counter()
             recs = _map(cfg, mapper, db, images, root / f"sparse_{model}_{mapper}", fixed, threads)
@@ -343,13 +344,14 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
             shift = distortion_shift_px(next(iter(rec.cameras.values()))) if n else float("nan")
             tried[f"{model}/{mapper}"] = {"registered": n, "reprojection_error_px": round(error, 4),
                                           "distortion_px": round(shift, 3), "seconds": round(time.perf_counter() - t0, 1)}
-            score = (min(n, enough), -error)  # enough frames first, then the lower reprojection error
+            # enough frames first, then a plausible camera, then the lower reprojection error
+            score = (min(n, enough), n > 0 and plausible_distortion(next(iter(rec.cameras.values()))), -error)
             if rec is not None and (best_score is None or score > best_score):
                 best, best_mapper, best_score = rec, mapper, score
             if n >= enough:
                 break
-        if len(models) > 1 and n >= enough and shift < NEGLIGIBLE_DISTORTION_PX:
-            break  # a pinhole model would explain the matches no better
+        if n >= enough and plausible_distortion(next(iter(rec.cameras.values()))):
+            break  # see AUTO_CAMERA_MODELS
     return best, best_mapper, {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
 
 
@@ -364,7 +366,13 @@ def distortion_shift_px(camera) -> float:
     return float(np.linalg.norm(pinhole - corners, axis=1).max())
 
 
-def _set_camera_model(db: Path, model: str) -> None:
+def plausible_distortion(camera) -> bool:
+    """Whether the camera's lens distortion moves no image corner by more than
+    MAX_PLAUSIBLE_DISTORTION of the image diagonal (see AUTO_CAMERA_MODELS)."""
+    return distortion_shift_px(camera) <= MAX_PLAUSIBLE_DISTORTION * np.hypot(camera.width, camera.height)
+
+
+def set_camera_model(db: Path, model: str) -> None:
     """Give the database's one camera another model, with the same initial focal length."""
     with pycolmap.Database.open(db) as d:
         cam = d.read_camera(1)

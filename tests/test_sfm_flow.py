@@ -2,6 +2,7 @@ import re
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
 
@@ -9,8 +10,9 @@ from cvd.errors import CvdError
 from cvd.metrics import flow_metrics, pose_metrics
 from cvd.pipeline import ProcessConfig, process
 from cvd.result import ResultFolder
-from cvd.sfm import NEGLIGIBLE_DISTORTION_PX, distortion_shift_px, fill_unregistered, pose_outliers
+from cvd.sfm import distortion_shift_px, fill_unregistered, plausible_distortion, pose_outliers
 from cvd.synth import SynthConfig, render_clip
+from cvd.synth.camera import distort_radial
 from cvd.synth.scenes import Scene, SceneObject, quad
 from cvd.synth.textures import make_texture, mip_pyramid
 from tests.helpers import render_rotation_only
@@ -61,12 +63,40 @@ def test_distortion_shift_is_the_corner_displacement():
     assert distortion_shift_px(cam) == pytest.approx(0.0, abs=1e-9)
 
 
-def test_auto_camera_model_maps_a_pinhole_only_when_the_distortion_matters(room_run):
+def test_auto_camera_model_maps_once_when_the_distortion_is_plausible(room_run):
     tried = room_run[1].report["stages"]["sfm"]["mappers_tried"]
-    radial = tried["SIMPLE_RADIAL/global"]
-    assert radial["registered"] == 24
-    pinhole_tried = any(k.startswith("SIMPLE_PINHOLE/") for k in tried)
-    assert pinhole_tried == (radial["distortion_px"] >= NEGLIGIBLE_DISTORTION_PX)
+    assert tried["SIMPLE_RADIAL/global"]["registered"] == 24
+    assert list(tried) == ["SIMPLE_RADIAL/global"]  # no second mapping with SIMPLE_PINHOLE
+
+
+def test_plausible_distortion_is_a_share_of_the_diagonal():
+    import pycolmap
+
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 500.0, 640, 360)
+    cam.params = [500.0, 320.0, 180.0, -0.05]  # about 9 px at the corners: a real lens
+    assert plausible_distortion(cam)
+    cam.params = [500.0, 320.0, 180.0, 0.6]  # about 110 px: the mapper bent the camera to fit something else
+    assert not plausible_distortion(cam)
+
+
+def test_a_distorted_lens_is_mapped_and_undistorted(room_run, tmp_path):
+    """Frames through a lens with k = -0.08 (about 7 px at the corners of 320x180): the auto
+    camera model keeps the distortion, recovers k and the focal length, and gives accurate poses."""
+    gt, _ = room_run
+    K = gt.read_cameras().frames[0].K
+    frames = tmp_path / "distorted"
+    frames.mkdir()
+    for path in sorted(gt.frames_dir.glob("*.png")):
+        cv2.imwrite(str(frames / path.name), distort_radial(cv2.imread(str(path)), K, -0.08))
+    result = process(frames, tmp_path / "out", stop_after="sfm", progress=False)
+    sfm = result.report["stages"]["sfm"]
+    assert sfm["camera_model"] == "SIMPLE_RADIAL" and sfm["registered"] == 24
+    f, _, _, k = sfm["camera_params"]
+    scale = 320 / result.report["stages"]["frames"]["sfm_size"][0]
+    assert f * scale == pytest.approx(K[0, 0], rel=0.03)
+    assert k == pytest.approx(-0.08, rel=0.25)
+    m = pose_metrics(*_poses(gt, result.out))
+    assert m["rotation_error_deg_median"] < 0.5
 
 
 def test_flow_is_accurate_and_masks_keep_most_visible_pixels(room_run):

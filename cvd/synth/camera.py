@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -99,3 +100,19 @@ class HandheldPath:
             jerk_at=float(rng.uniform(0.3, 0.7)) if jerk else None,
             jerk_axis_angle=np.radians(rng.uniform(-4, 4, 3)) if jerk else None,
         )
+
+
+def distort_radial(image: np.ndarray, K: np.ndarray, k: float, iterations: int = 20) -> np.ndarray:
+    """The (H, W, C) ``image`` of pinhole camera ``K`` (3, 3) as a lens with one radial coefficient
+    ``k`` records it: the ray at normalised image point u lands at u (1 + k |u|^2), COLMAP's
+    SIMPLE_RADIAL model with the same focal length and principal point."""
+    h, w = image.shape[:2]
+    f, cx, cy = K[0, 0], K[0, 2], K[1, 2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    xd, yd = (xx - cx) / f, (yy - cy) / f
+    u, v = xd.copy(), yd.copy()
+    for _ in range(iterations):  # invert the distortion: u = x_d / (1 + k |u|^2)
+        s = 1 + k * (u * u + v * v)
+        u, v = xd / s, yd / s
+    return cv2.remap(image, (u * f + cx).astype(np.float32), (v * f + cy).astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT)

@@ -308,18 +308,11 @@ FAR_MIN_RATIO = 2.0
 
 
 @torch.no_grad()
-def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig) -> torch.Tensor | None:
-    """(N, H, W) lower bound on each pixel's depth from the flow of all its pairs, or None when off.
-
-    Distant points (sky, the end of a street) have too little parallax to triangulate, but
-    their flow still says how far they are at least: the joint least-squares inverse depth over
-    every pair (:func:`cvd.geometry.inverse_depth_normal_terms`) plus ``far_sigmas`` standard
-    deviations is an upper bound on the inverse depth. The flow noise behind the standard
-    deviation is the pixel's own residual per pair, at least ``far_sigma_px``. Pixels seen in
-    fewer than ``FAR_MIN_PAIRS`` pair directions get 0 (no bound); pixels whose bound on the
-    inverse depth is not positive get infinity (callers cap it)."""
-    if cfg.far_sigma_px <= 0:
-        return None
+def far_field_inverse_depth(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(N, H, W) joint least-squares inverse depth of each pixel over the flow of all its pairs
+    (:func:`cvd.geometry.inverse_depth_normal_terms`), its standard deviation and the number of
+    pair directions behind it. The flow noise behind the standard deviation is the pixel's own
+    residual per pair, at least ``far_sigma_px``."""
     aa, ab, bb, n = (torch.zeros_like(clip.prior) for _ in range(4))
     for p, (i, j) in enumerate(clip.pairs):
         for d, (a, b) in enumerate(((i, j), (j, i))):
@@ -332,7 +325,22 @@ def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig) -> torch.Tensor | No
     bb = bb.clamp_min(1e-12)
     residual = ((aa - ab**2 / bb).clamp_min(0) / (n - 1).clamp_min(1)).sqrt()
     sigma = torch.maximum(residual, torch.tensor(cfg.far_sigma_px * clip.flow_scale))
-    upper = ab / bb + cfg.far_sigmas * sigma / bb.sqrt()
+    return ab / bb, sigma / bb.sqrt(), n
+
+
+@torch.no_grad()
+def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig) -> torch.Tensor | None:
+    """(N, H, W) lower bound on each pixel's depth from the flow of all its pairs, or None when off.
+
+    Distant points (sky, the end of a street) have too little parallax to triangulate, but
+    their flow still says how far they are at least: the least-squares inverse depth plus
+    ``far_sigmas`` standard deviations (:func:`far_field_inverse_depth`) is an upper bound on
+    the inverse depth. Pixels seen in fewer than ``FAR_MIN_PAIRS`` pair directions get 0 (no
+    bound); pixels whose bound on the inverse depth is not positive get infinity (callers cap it)."""
+    if cfg.far_sigma_px <= 0:
+        return None
+    inverse_depth, std, n = far_field_inverse_depth(clip, cfg)
+    upper = inverse_depth + cfg.far_sigmas * std
     bound = torch.where(upper > 0, 1.0 / upper.clamp_min(1e-12), torch.full_like(upper, float("inf")))
     return torch.where(n >= FAR_MIN_PAIRS, bound, 0.0)
 

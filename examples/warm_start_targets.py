@@ -1,11 +1,16 @@
 """Accuracy of the fine-tuning warm-start target by ground-truth depth band.
 
     python examples/warm_start_targets.py runs/bench_full/street [finetune.KEY=VALUE ...]
+    python examples/warm_start_targets.py runs/s13_w10/street_653_60f --far-field 256
 
 Reads a `cvd bench` clip folder (its `default/work` stages and `gt/depth`), builds the
 warm-start target (`cvd.finetune.triangulated_targets`) with the default fine-tuning config
 plus the given overrides (e.g. `far_sigma_px=0` turns the far-field bound off), aligns it to the
 ground truth by the median ratio on trusted pixels, and prints AbsRel and signed error per band.
+``--far-field D`` also prints, for the pixels at least D metres away, what the flow says of them
+(:func:`cvd.finetune.far_field_inverse_depth`): the least-squares inverse depth and its
+standard deviation over the true inverse depth (medians), grouped by the longest pair gap of
+the frame, and the spread of the aligned prior there.
 """
 
 import argparse
@@ -16,7 +21,7 @@ import cv2
 import numpy as np
 import torch
 
-from cvd.finetune import ClipTensors, FinetuneConfig, triangulated_targets
+from cvd.finetune import ClipTensors, FinetuneConfig, far_field_inverse_depth, triangulated_targets
 from cvd.flow import FlowStore
 from cvd.prior import PriorDepth
 from cvd.sfm import Reconstruction
@@ -33,7 +38,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("clip", type=Path, help="a clip folder of a cvd bench run (holds default/ and gt/)")
     parser.add_argument("overrides", nargs="*", help="FinetuneConfig fields as KEY=VALUE")
+    parser.add_argument("--far-field", type=float, default=None, metavar="D",
+                        help="also analyse the flow's inverse depth on pixels at least D metres away")
     args = parser.parse_args()
+    if args.far_field is not None and args.far_field <= 0:
+        parser.error("--far-field must be a positive depth in metres")
     torch.set_num_threads(1)
     work = args.clip / "default" / "work"
     cfg = FinetuneConfig()
@@ -55,6 +64,28 @@ def main() -> None:
         band = valid & (gt >= lo) & (gt <= hi)
         print(f"gt {lo:7.2f}-{hi:7.2f} m: trusted {trusted[band].mean():.2f}  trusted {_errors(target, gt, band & trusted, scale)}"
               f"  untrusted {_errors(target, gt, band & ~trusted, scale)}")
+    if args.far_field is not None:
+        _far_field(clip, cfg, gt, valid & (gt >= args.far_field), scale)
+
+
+def _far_field(clip: ClipTensors, cfg: FinetuneConfig, gt: np.ndarray, far: np.ndarray, scale: float) -> None:
+    if not far.any():
+        print("no pixel that far")
+        return
+    inverse_depth, std, _ = (t.numpy() for t in far_field_inverse_depth(clip, cfg))
+    truth = np.where(far, scale / np.where(gt > 0, gt, 1), np.nan)  # the true inverse depth in SfM units
+    longest = np.zeros(len(gt), int)
+    for i, j in clip.pairs:
+        longest[i], longest[j] = max(longest[i], j - i), max(longest[j], j - i)
+    print(f"pixels >= {np.min(gt[far]):.0f} m: {far.mean():.3f} of all")
+    for gap in sorted(set(longest)):
+        m = far & (longest == gap)[:, None, None]
+        if m.any():
+            print(f"  frames whose longest pair gap is {gap:2d}: least-squares inverse depth "
+                  f"{np.median(inverse_depth[m] / truth[m]):.2f}x the truth, std {np.median(std[m] / truth[m]):.2f}x")
+    ratio = clip.prior.numpy()[far] * scale / gt[far]
+    print("  aligned prior's depth over the truth: " + ", ".join(
+        f"p{q} {np.percentile(ratio, q):.2f}" for q in (10, 50, 90)))
 
 
 if __name__ == "__main__":

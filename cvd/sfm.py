@@ -341,16 +341,17 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
             rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
             n = rec.num_reg_images() if rec is not None else 0
             error = float(rec.compute_mean_reprojection_error()) if n else float("inf")
-            shift = distortion_shift_px(next(iter(rec.cameras.values()))) if n else float("nan")
+            camera = next(iter(rec.cameras.values())) if n else None
+            plausible = camera is not None and plausible_distortion(camera)
             tried[f"{model}/{mapper}"] = {"registered": n, "reprojection_error_px": round(error, 4),
-                                          "distortion_px": round(shift, 3), "seconds": round(time.perf_counter() - t0, 1)}
-            # enough frames first, then a plausible camera, then the lower reprojection error
-            score = (min(n, enough), n > 0 and plausible_distortion(next(iter(rec.cameras.values()))), -error)
+                                          "distortion_px": round(distortion_shift_px(camera), 3) if camera else float("nan"),
+                                          "seconds": round(time.perf_counter() - t0, 1)}
+            score = (min(n, enough), plausible, -error)  # enough frames, a plausible camera, the lower error
             if rec is not None and (best_score is None or score > best_score):
                 best, best_mapper, best_score = rec, mapper, score
             if n >= enough:
                 break
-        if n >= enough and plausible_distortion(next(iter(rec.cameras.values()))):
+        if n >= enough and plausible:
             break  # see AUTO_CAMERA_MODELS
     return best, best_mapper, {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
 

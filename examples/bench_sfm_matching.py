@@ -6,16 +6,16 @@
     python examples/bench_sfm_matching.py IMAGES GT --matching window20 --tracks-per-view 0 300 600
     python examples/bench_sfm_matching.py IMAGES GT --matching window10 --camera-models SIMPLE_RADIAL SIMPLE_PINHOLE --distort -0.02
 
-For each matching (``exhaustive``; ``windowN``: each frame with the next N, as the sfm stage
-runs it; ``quadraticN``: COLMAP's quadratic overlap, only the pairs at gaps 2^k for k < N, which
-the stage used until it failed on orbit 502; ``bothN``: the two together) the SfM images are matched into a fresh COLMAP
-database, which is then mapped with GLOMAP once per camera model (SIMPLE_RADIAL by default) and
-track budget (``sfm.tracks_per_view``; 0 keeps every track). ``--distort K`` first gives the
-images a lens distortion with the radial coefficient K (COLMAP's SIMPLE_RADIAL, at the true
-focal length; :func:`cvd.synth.camera.distort_radial`). Prints the seconds of feature
-extraction, matching and mapping, the mean reprojection error and the camera's distortion, and
-the median relative rotation error, ATE (percent of the trajectory) and focal length error
-against the ground truth.
+The SfM images' features are extracted once (``--distort K`` first gives the images a lens
+distortion with the radial coefficient K: COLMAP's SIMPLE_RADIAL at the true focal length,
+:func:`cvd.synth.camera.distort_radial`). For each matching (``exhaustive``; ``windowN``: each
+frame with the next N, as the sfm stage runs it; ``quadraticN``: COLMAP's quadratic overlap, only
+the pairs at gaps 2^k for k < N, which the stage used until it failed on orbit 502; ``bothN``:
+the two together) a copy of that database is matched and then mapped with GLOMAP once per camera
+model (SIMPLE_RADIAL by default) and track budget (``sfm.tracks_per_view``; 0 keeps every
+track). Prints the seconds of feature extraction, of matching and of mapping, the mean
+reprojection error and the camera's distortion, and the median relative rotation error, ATE
+(percent of the trajectory) and focal length error against the ground truth.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import pycolmap  # isort: skip
 from cvd.errors import CvdError
 from cvd.geometry import rescale_intrinsics
 from cvd.metrics import pose_metrics
-from cvd.result import ResultFolder
+from cvd.result import Cameras, ResultFolder
 from cvd.sfm import CAMERA_MODELS, distortion_shift_px, set_camera_model
 from cvd.synth.camera import distort_radial
 
@@ -41,45 +41,58 @@ from cvd.synth.camera import distort_radial
 SEQUENTIAL = {"window": (False,), "quadratic": (True,), "both": (False, True)}  # COLMAP's quadratic_overlap per pass
 
 
-def distorted_copy(images: Path, gt: ResultFolder, k: float, out: Path) -> Path:
+def distorted_copy(images: Path, cams: Cameras, k: float, out: Path) -> Path:
     """The SfM images as a lens with radial coefficient ``k`` and the true intrinsics records them."""
     out.mkdir()
-    cams = gt.read_cameras()
-    for path in sorted(images.glob("*.jpg")):
-        img = cv2.imread(str(path))
-        K = rescale_intrinsics(cams.frames[0].K, (cams.width, cams.height), (img.shape[1], img.shape[0]))
-        cv2.imwrite(str(out / path.name), distort_radial(img, K, k), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    paths = sorted(images.glob("*.jpg"))
+    h, w = cv2.imread(str(paths[0])).shape[:2]
+    K = rescale_intrinsics(cams.frames[0].K, (cams.width, cams.height), (w, h))
+    for path in paths:
+        cv2.imwrite(str(out / path.name), distort_radial(cv2.imread(str(path)), K, k), [cv2.IMWRITE_JPEG_QUALITY, 95])
     return out
 
 
-def run(images: Path, gt: ResultFolder, matching: str, models: list[str], budgets: list[int], work: Path,
-        threads: int, distort: float) -> Iterator[str]:
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
-    if distort:
-        images = distorted_copy(images, gt, distort, work / "images")
-    db = work / "database.db"
+def sequential_passes(matching: str) -> list[tuple[int, bool]] | None:
+    """(overlap, quadratic_overlap) of each sequential matching pass of a matching name; None for
+    exhaustive matching. Raises ValueError for an unknown name."""
+    if matching == "exhaustive":
+        return None
+    kind = matching.rstrip("0123456789")
+    if kind not in SEQUENTIAL or kind == matching:
+        raise ValueError(f"unknown matching {matching!r}: exhaustive, windowN, quadraticN or bothN")
+    return [(int(matching.removeprefix(kind)), quadratic) for quadratic in SEQUENTIAL[kind]]
+
+
+def extract(images: Path, db: Path, threads: int) -> list[str]:
+    """SIFT features of every image into a new database with one SIMPLE_RADIAL camera; the image names."""
     names = sorted(p.name for p in images.glob("*.jpg"))
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_RADIAL"
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads
     extraction.sift.max_num_features = 4096
-    t0 = time.perf_counter()
     pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
-    t1 = time.perf_counter()
+    return names
+
+
+def run(images: Path, features: Path, names: list[str], cams: Cameras, matching: str, models: list[str],
+        budgets: list[int], work: Path, threads: int) -> Iterator[str]:
+    """Match a copy of the ``features`` database as ``matching`` says, then map it once per camera model and budget."""
+    work.mkdir()
+    db = work / "database.db"
+    shutil.copy(features, db)
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = threads
-    if matching == "exhaustive":
+    t1 = time.perf_counter()
+    passes = sequential_passes(matching)
+    if passes is None:
         pycolmap.match_exhaustive(db, matching_options=options, device=pycolmap.Device.cpu)
-    else:
-        kind = matching.rstrip("0123456789")
-        for quadratic in SEQUENTIAL[kind]:
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = int(matching.removeprefix(kind))
-            pairing.quadratic_overlap = quadratic
-            pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu)
+    for overlap, quadratic in passes or []:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = overlap
+        pairing.quadratic_overlap = quadratic
+        pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu)
     t2 = time.perf_counter()
     for model in models:
         for budget in budgets:
@@ -90,19 +103,18 @@ def run(images: Path, gt: ResultFolder, matching: str, models: list[str], budget
             sparse, copy = work / f"sparse_{model}_tracks{budget}", work / f"database_{model}_tracks{budget}.db"
             sparse.mkdir()
             shutil.copy(db, copy)  # each mapping starts from the same matches
-            if model != reader.camera_model:
+            if model != "SIMPLE_RADIAL":  # the camera extract() created
                 set_camera_model(copy, model)
             t3 = time.perf_counter()
             recs = pycolmap.global_mapping(copy, images, sparse, mapping)
             t4 = time.perf_counter()
-            yield (f"{matching:10s} extract {t1 - t0:5.1f} s  match {t2 - t1:5.1f} s  {model:14s} tracks/view "
-                   f"{budget or 'all':>4}  map {t4 - t3:5.1f} s  {_accuracy(recs, names, gt)}")
+            yield (f"{matching:10s} match {t2 - t1:5.1f} s  {model:14s} tracks/view "
+                   f"{budget or 'all':>4}  map {t4 - t3:5.1f} s  {_accuracy(recs, names, cams)}")
 
 
-def _accuracy(recs: dict, names: list[str], gt: ResultFolder) -> str:
+def _accuracy(recs: dict, names: list[str], gt_cams: Cameras) -> str:
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
-    gt_cams = gt.read_cameras()
     keep = [k for k, n in enumerate(names) if n in by_name]
     pred = np.stack([np.vstack([by_name[names[k]].cam_from_world().matrix(), [0, 0, 0, 1]]) for k in keep])
     poses = pose_metrics(pred, gt_cams.poses()[keep])
@@ -136,17 +148,25 @@ def main():
         ap.error(str(e))
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     for matching in args.matching:
-        kind = matching.rstrip("0123456789")
-        if matching != "exhaustive" and (kind not in SEQUENTIAL or kind == matching):
-            ap.error(f"unknown matching {matching!r}: exhaustive, windowN, quadraticN or bothN")
+        try:
+            sequential_passes(matching)
+        except ValueError as e:
+            ap.error(str(e))
     unknown = [m for m in args.camera_models if m not in CAMERA_MODELS[1:]]
     if unknown:
         ap.error(f"unknown camera model {unknown[0]!r}: choose from {', '.join(CAMERA_MODELS[1:])}")
     if min(args.tracks_per_view) < 0:
         ap.error("--tracks-per-view must be >= 0 (0: every track)")
+    cams = ResultFolder(args.gt).read_cameras()
+    shutil.rmtree(args.work, ignore_errors=True)
+    args.work.mkdir(parents=True)
+    images = distorted_copy(args.images, cams, args.distort, args.work / "images") if args.distort else args.images
+    t0 = time.perf_counter()
+    names = extract(images, args.work / "features.db", args.threads)
+    print(f"feature extraction {time.perf_counter() - t0:.1f} s", flush=True)
     for matching in args.matching:
-        for line in run(args.images, ResultFolder(args.gt), matching, args.camera_models, args.tracks_per_view,
-                        args.work / matching, args.threads, args.distort):
+        for line in run(images, args.work / "features.db", names, cams, matching, args.camera_models,
+                        args.tracks_per_view, args.work / matching, args.threads):
             print(line, flush=True)
 
 

@@ -68,7 +68,9 @@ class FinetuneConfig:
     of the flow) behind the far-field bound on untrusted pixels (0: off), which keeps them at least as
     far as their flow allows (the least-squares inverse depth plus far_sigmas standard deviations),
     up to far_max_ratio x the frame's median triangulated depth (see
-    :func:`far_field_bound`); prior_weight: warm-start weight of prior pixels;
+    :func:`far_field_bound`); fill_lambda / fill_sigma_color: smoothness and colour scale (0-255) of
+    the image-guided fill of untrusted pixels from trusted ones (:func:`guided_fill`; 0: the fitted
+    prior alone); prior_weight: warm-start weight of untrusted pixels;
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
     precision: number format of the training passes: "auto" (bfloat16 autocast where the
@@ -97,7 +99,10 @@ class FinetuneConfig:
     far_sigma_px: float = 0.2
     far_sigmas: float = 2.0
     far_max_ratio: float = 20.0
+    fill_lambda: float = 32.0
+    fill_sigma_color: float = 8.0
     prior_weight: float = 0.1
+    refine_channels: int = 16
     anchor_weight: float = 0.0
     smoothness_weight: float = 0.0
     precision: str = "auto"
@@ -111,10 +116,16 @@ class FinetuneConfig:
             raise CvdError(f"finetune.train must be one of {', '.join(TRAINABLE)}, got {self.train!r}")
         if not 0.1 <= self.resolution <= 1.0:
             raise CvdError(f"finetune.resolution must be in [0.1, 1], got {self.resolution}")
+        if self.refine_channels < 0:
+            raise CvdError(f"finetune.refine_channels must be >= 0 (0: no edge refiner), got {self.refine_channels}")
         if self.epochs < 0 or self.warm_start_steps < 0 or self.pairs_per_batch < 1 or self.warm_start_batch < 1:
             raise CvdError("finetune.epochs and warm_start_steps must be >= 0, batch sizes >= 1")
         if self.precision not in PRECISIONS:
             raise CvdError(f"finetune.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.fill_lambda < 0 or self.fill_sigma_color <= 0:
+            raise CvdError(f"finetune.fill_lambda must be >= 0 and fill_sigma_color > 0, got {self.fill_lambda} "
+                           f"and {self.fill_sigma_color}", hint="the defaults are fill_lambda = 32 (0 turns the fill "
+                           "off) and fill_sigma_color = 8")
         if self.far_sigma_px < 0 or self.far_sigmas < 0 or self.far_max_ratio <= FAR_MIN_RATIO:
             raise CvdError(f"finetune.far_sigma_px and far_sigmas must be >= 0 and finetune.far_max_ratio above "
                            f"{FAR_MIN_RATIO:g}, got {self.far_sigma_px}, {self.far_sigmas} and {self.far_max_ratio}",
@@ -247,8 +258,9 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     ``min_parallax_deg`` of parallax. In the hierarchy only every 2^k-th frame has pairs at
     gap 2^(k+1), so the first pass's trusted depth of every frame j is then moved along the
     flow into each frame i paired with it, as one more estimate for i. The median over all
-    estimates is the target where trusted; elsewhere the prior, fitted per frame to it
-    (:func:`fit_inverse_depth`), and no nearer than the far-field bound (:func:`far_field_bound`,
+    estimates is the target where trusted; elsewhere the trusted depth spread along the image
+    (:func:`guided_fill`) where enough trusted pixels lie near in space and colour, else the prior,
+    fitted per frame to it (:func:`fit_inverse_depth`); in both cases no nearer than the far-field bound (:func:`far_field_bound`,
     where it lies between ``FAR_MIN_RATIO`` and ``far_max_ratio`` times the frame's median
     trusted depth). With the bound on, pixels where the prior scaled by its median ratio is
     beyond ``FAR_MIN_RATIO`` times that median are also no nearer than the scaled prior: a
@@ -287,6 +299,8 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     for k in range(N):
         med, ok = _combine(direct[k] + moved[k] or [nan], cfg)
         fill = fit_inverse_depth(clip.prior[k], med, ok)
+        if cfg.fill_lambda > 0 and ok.any():
+            fill = guided_fill(clip.images[k], med, ok, fill, cfg.fill_lambda, cfg.fill_sigma_color)
         if far is not None:
             typical = med[ok].median() if ok.any() else fill.median()
             bound = far[k].clamp_max(cfg.far_max_ratio * typical)
@@ -297,6 +311,25 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
         target[k] = torch.where(ok, med, fill)
         trusted[k] = ok
     return target, trusted
+
+
+GUIDED_FILL_SUPPORT = 1e-3  # least smoothed share of trusted pixels behind a guided fill value
+
+
+def guided_fill(image: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, fallback: torch.Tensor,
+                lam: float, sigma_color: float) -> torch.Tensor:
+    """(H, W) depth where ``mask`` holds, elsewhere its inverse spread along the (3, H, W) image
+    by normalised edge-aware smoothing (OpenCV's fast global smoother of the masked inverse depth
+    over that of the mask), so that an untrusted pixel takes the depth of trusted pixels of its
+    colour nearby: depth edges follow image edges. ``fallback`` where the smoothed mask is below
+    ``GUIDED_FILL_SUPPORT`` (no trusted pixel of that colour within reach)."""
+    guide = (image.permute(1, 2, 0) * 255).round().to(torch.uint8).cpu().numpy()
+    inverse = torch.where(mask, 1.0 / depth.clamp_min(1e-6), 0.0).float().cpu().numpy()
+    support = cv2.ximgproc.fastGlobalSmootherFilter(guide, mask.float().cpu().numpy(), lam, sigma_color)
+    spread = cv2.ximgproc.fastGlobalSmootherFilter(guide, inverse, lam, sigma_color) / np.maximum(support, 1e-6)
+    support, spread = (torch.from_numpy(a).to(depth.device) for a in (support, spread))
+    filled = torch.where((support >= GUIDED_FILL_SUPPORT) & (spread > 0), 1.0 / spread.clamp_min(1e-6), fallback)
+    return torch.where(mask, depth, filled)
 
 
 FAR_MIN_PAIRS = 3  # pair directions a pixel needs for the bound (and for its own noise estimate)
@@ -491,6 +524,9 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     t0 = time.perf_counter()
     model, _ = load_prior(prior_cfg.weights, device, prior_cfg.name)
     model.train()
+    if cfg.refine_channels > 0 and model.refiner is None:
+        model.add_refiner(cfg.refine_channels)
+        model.refiner.to(device, memory_format=torch.channels_last)
     freeze_batch_norm(model)  # PyD-Net has none; the MobileNet priors keep their training statistics
     if cfg.train == "decoders":
         for p in model.encoder.parameters():

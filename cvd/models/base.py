@@ -38,12 +38,18 @@ class DepthNet(nn.Module):
     encoder in ``self.encoder`` (fine-tuning can freeze it) and return from
     ``forward`` the multi-scale normalised disparities, finest first, the finest
     at half the input resolution: a list of (B, 1, H/2, W/2), (B, 1, H/4, W/4), ...
+    Fine-tuning may add an :class:`~cvd.models.refine.EdgeRefiner` (:meth:`add_refiner`),
+    which corrects the upsampled finest head at the input resolution.
     """
 
     multiple: int = 64
     encoder: nn.Module
     frozen_batch_norm: bool = False
     warm_start_lr_scale: float = 1.0  # multiplies finetune.warm_start_lr: some architectures need a gentler warm start
+
+    def __init__(self):
+        super().__init__()
+        self.refiner: nn.Module | None = None
 
     def train(self, mode: bool = True) -> "DepthNet":
         """As :meth:`nn.Module.train`, except that BatchNorm layers stay in eval mode after :func:`freeze_batch_norm`."""
@@ -65,7 +71,13 @@ class DepthNet(nn.Module):
         size = (max(m, (H + m // 2) // m * m), max(m, (W + m // 2) // m * m))
         x = F.interpolate(image, size=size, mode="bilinear", align_corners=False) if size != (H, W) else image
         disp = self.forward(x.contiguous(memory_format=torch.channels_last))[0]
-        return F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False)
+        disp = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False)
+        return disp if self.refiner is None else self.refiner(image, disp)
+
+    def add_refiner(self, channels: int) -> None:
+        """Attach a new :class:`~cvd.models.refine.EdgeRefiner` (which starts as the identity)."""
+        from .refine import EdgeRefiner
+        self.refiner = EdgeRefiner(channels)
 
     def predict_depth(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) -> (B, H, W) depth in network units."""

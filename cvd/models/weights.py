@@ -73,8 +73,12 @@ def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
 
 
 def load_into(model: torch.nn.Module, path: Path) -> dict:
-    """Load weights from ``path`` into ``model``; returns the metadata."""
+    """Load weights from ``path`` into ``model``; returns the metadata. Weights fine-tuned with an
+    edge refiner give the model one (:meth:`cvd.models.base.DepthNet.add_refiner`)."""
     state, meta = read_weights(path)
+    if "refiner.body.0.weight" in state and getattr(model, "refiner", False) is None:
+        from .refine import EdgeRefiner
+        model.add_refiner(EdgeRefiner.channels_in(state))
     arch = meta.get("architecture")
     if arch and arch != type(model).__name__:
         raise CvdError(f"weights {path} are for {arch}, not {type(model).__name__}",

@@ -48,7 +48,10 @@ MATCHING = ("auto", "exhaustive", "sequential")
 # rotation error and a focal length 15 % low, against 0.02 deg with a window of 20 (990 pairs)
 # or exhaustive matching; adding the 2^k pairs to the window brought the failure back (2.4 deg).
 # A window of 10 (COLMAP's default size, 545 pairs) mapped orbit 502, orbit 652, room 651 and
-# street 653 as accurately as one of 20 with 4-9 s less matching (docs/pipeline.md).
+# street 653 as accurately as one of 20 with 4-9 s less matching, but on the forward-moving street
+# 673 GLOMAP then failed: SIMPLE_RADIAL gave no model and SIMPLE_PINHOLE a focal length 41 % low
+# and 7.3 deg rotation error, against 0.008 deg with a window of 20 or exhaustive matching. The
+# window is 20 again (docs/pipeline.md).
 CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 # "auto" maps with SIMPLE_RADIAL, and with SIMPLE_PINHOLE only when that registers too few frames
 # or its distortion is implausible: it moves an image corner by more than MAX_PLAUSIBLE_DISTORTION
@@ -100,7 +103,7 @@ class SfmConfig:
     exhaustive_max_frames: int = 24
     fallback_global: bool = True
     fallback_below: float = 0.9
-    overlap: int = 10
+    overlap: int = 20
     max_features: int = 4096
     mask_dir: Path | None = None
     min_registered: float = 0.5

@@ -1,7 +1,7 @@
 """One fine-tuning step: its working set (model, gradients, optimiser state, activations) and its time.
 
     python examples/bench_finetune_step.py                     # default preset (half resolution)
-    python examples/bench_finetune_step.py --resolution 1.0 --precision fp32   # paper preset
+    python examples/bench_finetune_step.py --resolution 1.0 --precision fp32 --refine-channels 0   # paper preset
     python examples/bench_finetune_step.py --pairs 1           # about a warm-start step of 2 frames
 
 Model, gradient and Adam-state sizes are counted from the tensors; the activations of one
@@ -37,12 +37,18 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=20, help="timed steps (default: 20)")
     ap.add_argument("--precision", choices=PRECISIONS, default="auto", help="as finetune.precision (default: auto)")
+    ap.add_argument("--refine-channels", type=int, default=16,
+                    help="as finetune.refine_channels: width of the edge refiner, 0 = none (default: 16)")
     args = ap.parse_args()
+    if args.refine_channels < 0:
+        ap.error("--refine-channels must be >= 0")
     dtype = autocast_dtype(args.precision, torch.device("cpu"))
     torch.set_num_threads(args.threads)
     W, H = round(384 * args.resolution), round(216 * args.resolution)
     frames = min(2 * args.pairs, args.pairs + 3)  # hierarchical pairs share frames: about 7 for 4 pairs
     model, _ = load_prior(None)
+    if args.refine_channels:
+        model.add_refiner(args.refine_channels)
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)
     images = torch.rand(frames, 3, H, W)
@@ -72,7 +78,8 @@ def main():
     model_mb = n * 4 / 2**20
     adam_mb = sum(v.numel() * v.element_size() for st in opt.state.values() for v in st.values() if torch.is_tensor(v)) / 2**20
     print(f"working size {W}x{H}, {args.pairs} pairs ({frames} frames in one forward pass), "
-          f"{'float32' if dtype is None else 'bfloat16 autocast'}")
+          f"{'float32' if dtype is None else 'bfloat16 autocast'}, "
+          f"{f'edge refiner of {args.refine_channels} channels' if args.refine_channels else 'no edge refiner'}")
     print(f"model {model_mb:.1f} MB, gradients {model_mb:.1f} MB, Adam state {adam_mb:.1f} MB ({n:,} parameters)")
     print(f"one optimiser step raises peak resident memory by {step_mb:.0f} MB (activations, gradients, Adam state, "
           f"allocator pools) over {base:.0f} MB before it")

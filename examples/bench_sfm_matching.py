@@ -113,6 +113,8 @@ def run(images: Path, features: Path, names: list[str], cams: Cameras, matching:
 
 
 def _accuracy(recs: dict, names: list[str], gt_cams: Cameras) -> str:
+    if not recs:
+        return "mapping failed (no reconstruction)"
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
     keep = [k for k, n in enumerate(names) if n in by_name]

@@ -8,8 +8,8 @@ import torch
 
 from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
-from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, network_depth,
-                          triangulated_targets, warm_start_lr)
+from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, guided_fill,
+                          network_depth, triangulated_targets, warm_start_lr)
 from cvd.geometry import relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
 from cvd.synth import SynthConfig, render_clip
@@ -26,6 +26,31 @@ def test_prior_fit_recovers_scale_and_shift_in_disparity():
     few[0, :10] = True
     assert torch.equal(fit_inverse_depth(prior, depth, few), prior)  # too few pixels: unchanged
     assert torch.equal(fit_inverse_depth(prior, 1.0 / (-1.0 / prior + 5), mask), prior)  # reversed order: unchanged
+
+
+def test_guided_fill_gives_untrusted_pixels_the_depth_of_their_colour():
+    """A dark region at 2 m meets a bright one at 8 m; a band of untrusted pixels straddles the
+    edge. Each untrusted pixel takes its own side's depth, not a blend; a region with no trusted
+    pixel of its colour keeps the fallback."""
+    H, W = 40, 64
+    image = torch.zeros(3, H, W)
+    image[:, :, W // 2:] = 1.0
+    depth = torch.where(torch.arange(W) < W // 2, 2.0, 8.0).expand(H, W).clone()
+    mask = torch.ones(H, W, dtype=torch.bool)
+    mask[:, W // 2 - 6:W // 2 + 6] = False
+    fallback = torch.full((H, W), 5.0)
+    filled = guided_fill(image, torch.where(mask, depth, torch.nan), mask, fallback, 32.0, 8.0)
+    torch.testing.assert_close(filled, depth, rtol=0.01, atol=0)
+    dark_only = mask & (torch.arange(W) < W // 2)
+    filled = guided_fill(image, depth, dark_only, fallback, 32.0, 8.0)
+    torch.testing.assert_close(filled[:, :W // 2], depth[:, :W // 2], rtol=0.01, atol=0)
+    assert torch.equal(filled[:, W // 2:], fallback[:, W // 2:])
+
+
+@pytest.mark.parametrize("bad", [{"fill_lambda": -1.0}, {"fill_sigma_color": 0.0}, {"refine_channels": -1}])
+def test_fill_and_refiner_settings_are_checked(bad):
+    with pytest.raises(CvdError, match="fill_|refine_channels"):
+        FinetuneConfig(**bad).validate()
 
 
 def test_warm_start_lr_warms_up_then_decays_to_five_percent():

@@ -41,6 +41,38 @@ def test_weights_round_trip_with_metadata(tmp_path):
         torch.testing.assert_close(a.half().float(), b)
 
 
+def test_edge_refiner_starts_as_the_identity_and_trains():
+    torch.manual_seed(0)
+    model = PyDNet()
+    images = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        before = model.predict_disparity(images)
+    model.add_refiner(8)
+    after = model.predict_disparity(images)
+    torch.testing.assert_close(after, before, rtol=0, atol=1e-6)
+    (after - 0.5).abs().mean().backward()
+    assert float(model.refiner.body[-1].weight.grad.abs().sum()) > 0  # the zero layer still learns
+    assert all(p.grad is not None for p in model.encoder.parameters())
+
+
+def test_weights_fine_tuned_with_a_refiner_load_back_with_it(tmp_path):
+    torch.manual_seed(0)
+    model = PyDNet()
+    model.add_refiner(8)
+    torch.nn.init.normal_(model.refiner.body[-1].weight, std=0.5)  # a refiner that changes the output
+    path = tmp_path / "finetuned.safetensors"
+    save_weights(model, path, {"architecture": "PyDNet"})
+    fresh = PyDNet()
+    load_into(fresh, path)
+    assert fresh.refiner is not None and fresh.refiner.body[0].out_channels == 8
+    images = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        expected = model.predict_disparity(images)
+        torch.testing.assert_close(fresh.predict_disparity(images), expected, rtol=0, atol=2e-3)
+        fresh.refiner = None
+        assert float((fresh.predict_disparity(images) - expected).abs().max()) > 2e-2  # the refiner matters
+
+
 def test_corrupt_and_mismatched_weights_give_clear_errors(tmp_path):
     path = tmp_path / "w.safetensors"
     save_weights(PyDNet(), path, {})

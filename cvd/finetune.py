@@ -260,7 +260,8 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     flow into each frame i paired with it, as one more estimate for i. The median over all
     estimates is the target where trusted; elsewhere the trusted depth spread along the image
     (:func:`guided_fill`) where enough trusted pixels lie near in space and colour, else the prior,
-    fitted per frame to it (:func:`fit_inverse_depth`); in both cases no nearer than the far-field bound (:func:`far_field_bound`,
+    fitted per frame to it (:func:`fit_inverse_depth`); in both cases no nearer than the
+    far-field bound (:func:`far_field_bound`,
     where it lies between ``FAR_MIN_RATIO`` and ``far_max_ratio`` times the frame's median
     trusted depth). With the bound on, pixels where the prior scaled by its median ratio is
     beyond ``FAR_MIN_RATIO`` times that median are also no nearer than the scaled prior: a
@@ -526,7 +527,6 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     model.train()
     if cfg.refine_channels > 0 and model.refiner is None:
         model.add_refiner(cfg.refine_channels)
-        model.refiner.to(device, memory_format=torch.channels_last)
     freeze_batch_norm(model)  # PyD-Net has none; the MobileNet priors keep their training statistics
     if cfg.train == "decoders":
         for p in model.encoder.parameters():

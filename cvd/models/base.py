@@ -75,9 +75,11 @@ class DepthNet(nn.Module):
         return disp if self.refiner is None else self.refiner(image, disp)
 
     def add_refiner(self, channels: int) -> None:
-        """Attach a new :class:`~cvd.models.refine.EdgeRefiner` (which starts as the identity)."""
+        """Attach a new :class:`~cvd.models.refine.EdgeRefiner` (which starts as the identity), on the
+        model's device and in its channels-last layout."""
         from .refine import EdgeRefiner
-        self.refiner = EdgeRefiner(channels)
+        device = next(self.parameters()).device
+        self.refiner = EdgeRefiner(channels).to(device, memory_format=torch.channels_last)
 
     def predict_depth(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) -> (B, H, W) depth in network units."""

@@ -16,9 +16,11 @@ class EdgeRefiner(nn.Module):
     last layer starts at zero, so a new refiner returns its input unchanged."""
 
     @staticmethod
-    def channels_in(state: dict) -> int:
-        """The ``channels`` of the refiner whose weights are in a state dict (keys ``refiner.*``)."""
-        return int(state["refiner.body.0.weight"].shape[0])
+    def channels_in(state: dict) -> int | None:
+        """The ``channels`` of the refiner whose weights are in a model's state dict (keys
+        ``refiner.*``), None when it has none."""
+        first = state.get("refiner.body.0.weight")
+        return None if first is None else int(first.shape[0])
 
     def __init__(self, channels: int = 16):
         super().__init__()

@@ -76,9 +76,10 @@ def load_into(model: torch.nn.Module, path: Path) -> dict:
     """Load weights from ``path`` into ``model``; returns the metadata. Weights fine-tuned with an
     edge refiner give the model one (:meth:`cvd.models.base.DepthNet.add_refiner`)."""
     state, meta = read_weights(path)
-    if "refiner.body.0.weight" in state and getattr(model, "refiner", False) is None:
-        from .refine import EdgeRefiner
-        model.add_refiner(EdgeRefiner.channels_in(state))
+    from .refine import EdgeRefiner
+    channels = EdgeRefiner.channels_in(state)
+    if channels and hasattr(model, "add_refiner") and model.refiner is None:
+        model.add_refiner(channels)
     arch = meta.get("architecture")
     if arch and arch != type(model).__name__:
         raise CvdError(f"weights {path} are for {arch}, not {type(model).__name__}",

@@ -37,8 +37,8 @@ from .cache import StageDir, fingerprint
 from .device import PRECISIONS, autocast_dtype
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .flow import FlowStore
-from .geometry import (inverse_depth_normal_terms, pixel_grid, relative_pose, rescale_intrinsics, sample,
-                       transform_points, triangulate_flow, unproject_pixels)
+from .geometry import (depth_seen_from_other_view, inverse_depth_normal_terms, pixel_grid, relative_pose,
+                       rescale_intrinsics, sample, transform_points, triangulate_flow, unproject_pixels)
 from .losses import edge_aware_smoothness, geometric_pair_losses
 from .models.base import MAX_DISP, MIN_DISP, disparity_to_depth, freeze_batch_norm
 from .models.weights import save_weights
@@ -71,6 +71,9 @@ class FinetuneConfig:
     :func:`far_field_bound`); fill_lambda / fill_sigma_color: smoothness and colour scale (0-255) of
     the image-guided fill of untrusted pixels from trusted ones (:func:`guided_fill`; 0: the fitted
     prior alone); prior_weight: warm-start weight of untrusted pixels;
+    fuse_max_gap / fuse_tolerance: the written depth of each frame is averaged with its
+    neighbours' at gaps 1, 2, 4 ... up to fuse_max_gap frames, moved into it with the camera
+    poses, where they agree with it within fuse_tolerance (relative; :func:`fuse_views`; 0: off);
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
     precision: number format of the training passes: "auto" (bfloat16 autocast where the
@@ -102,6 +105,8 @@ class FinetuneConfig:
     fill_lambda: float = 32.0
     fill_sigma_color: float = 8.0
     prior_weight: float = 0.1
+    fuse_max_gap: int = 8
+    fuse_tolerance: float = 0.1
     refine_channels: int = 16
     anchor_weight: float = 0.0
     smoothness_weight: float = 0.0
@@ -122,6 +127,10 @@ class FinetuneConfig:
             raise CvdError("finetune.epochs and warm_start_steps must be >= 0, batch sizes >= 1")
         if self.precision not in PRECISIONS:
             raise CvdError(f"finetune.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.fuse_max_gap < 0 or not 0 < self.fuse_tolerance < 1:
+            raise CvdError(f"finetune.fuse_max_gap must be >= 0 and fuse_tolerance between 0 and 1, got "
+                           f"{self.fuse_max_gap} and {self.fuse_tolerance}",
+                           hint="the defaults are fuse_max_gap = 8 (0 turns the fusion off) and fuse_tolerance = 0.1")
         if self.fill_lambda < 0 or self.fill_sigma_color <= 0:
             raise CvdError(f"finetune.fill_lambda must be >= 0 and fill_sigma_color > 0, got {self.fill_lambda} "
                            f"and {self.fill_sigma_color}", hint="the defaults are fill_lambda = 32 (0 turns the fill "
@@ -396,6 +405,29 @@ def fit_inverse_depth(prior: torch.Tensor, depth: torch.Tensor, mask: torch.Tens
 
 
 @torch.no_grad()
+def fuse_views(depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, max_gap: int,
+               tolerance: float) -> tuple[torch.Tensor, float]:
+    """Each frame's (N, H, W) depth averaged with the depth of the frames 1, 2, 4 ... ``max_gap``
+    before and after it, moved into its camera (:func:`cvd.geometry.depth_seen_from_other_view`;
+    K: (N, 3, 3), cam_from_world: (N, 4, 4)), on the pixels where that agrees with its own within
+    ``tolerance`` (relative), so occlusions and depth edges keep their own depth. Also returns
+    the mean number of views behind a pixel (1: nothing fused)."""
+    N = len(depth)
+    total, count = depth.clone(), torch.ones_like(depth)
+    for gap in (2**k for k in range(max_gap.bit_length())):
+        if gap > max_gap or gap >= N:
+            break
+        for a, b in ((slice(gap, N), slice(0, N - gap)), (slice(0, N - gap), slice(gap, N))):  # j = i - gap, i + gap
+            z, valid = depth_seen_from_other_view(depth[a], depth[b], K[a], K[b],
+                                                  relative_pose(cam_from_world[a], cam_from_world[b]))
+            agree = valid & ((z - depth[a]).abs() <= tolerance * depth[a])
+            total[a] += torch.where(agree, z, 0.0)
+            count[a] += agree.float()
+    fused, views = total / count, float(count.mean())
+    return fused, round(views, 3)
+
+
+@torch.no_grad()
 def _predict_all(model, clip: ClipTensors, scale: float) -> torch.Tensor:
     """(N, H, W) depth of every frame at working resolution, 4 frames a pass, in eval mode."""
     model.eval()
@@ -634,12 +666,18 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     size = (rec.cameras.height, rec.cameras.width)
     if depth.shape[-2:] != size:
         depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
+    fused_views = None
+    if cfg.fuse_max_gap > 0:
+        cams = rec.cameras
+        depth, fused_views = fuse_views(depth[:, 0].float().cpu(), torch.from_numpy(cams.intrinsics()).float(),
+                                        torch.from_numpy(cams.poses()).float(), cfg.fuse_max_gap, cfg.fuse_tolerance)
+        depth = depth[:, None]
     depth = depth[:, 0].cpu().numpy().astype(np.float32)
     np.save(stage.path / "depth.npy", depth)
     save_weights(model, stage.path / "weights.safetensors", {"architecture": type(model).__name__, "finetuned_on": str(rec.root)})
     ckpt_path.unlink(missing_ok=True)
     summary = {"pairs": P, "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),
                "initial": initial, "final": final, "history": history, "seconds": round(time.perf_counter() - t0, 2),
-               "resumed": resumed is not None}
+               "fused_views": fused_views, "resumed": resumed is not None}
     stage.finish(key, summary)
     return FinetuneResult(depth, summary), key

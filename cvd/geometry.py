@@ -141,6 +141,30 @@ def rigid_flow(
     return flow, z, visible
 
 
+def depth_seen_from_other_view(
+    depth: torch.Tensor, depth_other: torch.Tensor, K: torch.Tensor, K_other: torch.Tensor, other_from_cam: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The other view's depth map moved into this camera, pixel by pixel.
+
+    Each pixel is moved into the other camera with its own ``depth``; the other view's depth
+    there (bilinearly sampled) gives a point, whose depth in this camera is returned.
+
+    Args:
+        depth: (B, H, W); depth_other: (B, H', W'); K, K_other: (B, 3, 3); other_from_cam: (B, 4, 4).
+    Returns:
+        z: (B, H, W) depth in this camera; valid: (B, H, W) where the pixel lands inside the
+        other image on positive depth.
+    """
+    uv, z = reproject(depth, K, K_other, other_from_cam)
+    Ho, Wo = depth_other.shape[-2:]
+    d_at = sample(depth_other[:, None], uv)[:, 0]
+    v_at = sample((depth_other > 0).to(depth_other.dtype)[:, None], uv)[:, 0]
+    points = unproject_pixels(uv, d_at, K_other)
+    back = transform_points(torch.linalg.inv(other_from_cam), points)[..., 2]
+    valid = (depth > 0) & (z > 0) & in_image(uv, Ho, Wo) & (v_at > 0.999) & (back > 0)
+    return back, valid
+
+
 def rescale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
     """(3, 3) K of an image resized from ``src_size`` to ``dst_size`` (W, H), pixel centres at integers."""
     sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]

@@ -8,9 +8,9 @@ import torch
 
 from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
-from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, guided_fill,
+from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, fuse_views, guided_fill,
                           network_depth, triangulated_targets, warm_start_lr)
-from cvd.geometry import relative_pose, rigid_flow
+from cvd.geometry import depth_seen_from_other_view, relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
 from cvd.synth import SynthConfig, render_clip
 
@@ -47,9 +47,10 @@ def test_guided_fill_gives_untrusted_pixels_the_depth_of_their_colour():
     assert torch.equal(filled[:, W // 2:], fallback[:, W // 2:])
 
 
-@pytest.mark.parametrize("bad", [{"fill_lambda": -1.0}, {"fill_sigma_color": 0.0}, {"refine_channels": -1}])
-def test_fill_and_refiner_settings_are_checked(bad):
-    with pytest.raises(CvdError, match="fill_|refine_channels"):
+@pytest.mark.parametrize("bad", [{"fill_lambda": -1.0}, {"fill_sigma_color": 0.0}, {"refine_channels": -1},
+                                 {"fuse_max_gap": -1}, {"fuse_tolerance": 0.0}])
+def test_fill_refiner_and_fusion_settings_are_checked(bad):
+    with pytest.raises(CvdError, match="fill_|refine_channels|fuse_"):
         FinetuneConfig(**bad).validate()
 
 
@@ -112,6 +113,34 @@ def street_gt(tmp_path_factory):
     view = SimpleNamespace(pairs=pairs, poses=poses, K=K, flows=torch.stack(flows), masks=torch.stack(masks),
                            prior=torch.ones_like(depth), flow_scale=1.0)
     return view, depth
+
+
+def test_view_fusion_averages_out_noise_and_keeps_what_disagrees(street_gt):
+    """The true depth moved into a neighbour's camera is that camera's true depth, so fusing it
+    changes nothing; independent noise per frame shrinks; a frame's wrong blob stays its own
+    (the neighbours disagree beyond the tolerance) and does not leak into the neighbours."""
+    clip, depth = street_gt
+    K, poses = clip.K, clip.poses
+    z, valid = depth_seen_from_other_view(depth[3:4], depth[4:5], K[3:4], K[4:5], relative_pose(poses[3:4], poses[4:5]))
+    assert valid.float().mean() > 0.8
+    assert ((z - depth[3:4]).abs() / depth[3:4])[valid].median() < 1e-3
+    fused, views = fuse_views(depth, K, poses, 4, 0.1)
+    assert views > 3
+    assert ((fused - depth).abs() / depth).median() < 1e-3
+    torch.manual_seed(0)
+    noisy = depth * (1 + 0.03 * torch.randn_like(depth))
+    fused, _ = fuse_views(noisy, K, poses, 4, 0.1)
+    error = lambda d: ((d - depth).abs() / depth).mean()
+    assert error(fused) < 0.6 * error(noisy)
+    wrong = depth.clone()
+    wrong[5, 20:40, 60:100] *= 2
+    fused, _ = fuse_views(wrong, K, poses, 4, 0.1)
+    blob = (slice(20, 40), slice(60, 100))
+    kept = (fused[5][blob] - wrong[5][blob]).abs() <= 1e-4 * wrong[5][blob]
+    assert kept.float().mean() > 0.9  # the rest agrees by chance with a surface twice as far
+    assert ((fused[[4, 6]] - depth[[4, 6]]).abs() / depth[[4, 6]]).max() < 0.11  # nothing beyond the tolerance
+    same, views = fuse_views(noisy, K, poses, 0, 0.1)
+    assert torch.equal(same, noisy) and views == 1
 
 
 def test_a_resumed_guard_keeps_counting_its_restarts():

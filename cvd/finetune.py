@@ -127,6 +127,11 @@ class FinetuneConfig:
             raise CvdError("finetune.epochs and warm_start_steps must be >= 0, batch sizes >= 1")
         if self.precision not in PRECISIONS:
             raise CvdError(f"finetune.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        weights = {"anchor_weight": self.anchor_weight, "smoothness_weight": self.smoothness_weight,
+                   "prior_weight": self.prior_weight}
+        negative = [f"{name} = {value}" for name, value in weights.items() if value < 0]
+        if negative:
+            raise CvdError(f"finetune loss weights must be >= 0 (0: off), got {', '.join(negative)}")
         if self.fuse_max_gap < 0 or not 0 < self.fuse_tolerance < 1:
             raise CvdError(f"finetune.fuse_max_gap must be >= 0 and fuse_tolerance between 0 and 1, got "
                            f"{self.fuse_max_gap} and {self.fuse_tolerance}",

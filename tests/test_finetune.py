@@ -48,9 +48,10 @@ def test_guided_fill_gives_untrusted_pixels_the_depth_of_their_colour():
 
 
 @pytest.mark.parametrize("bad", [{"fill_lambda": -1.0}, {"fill_sigma_color": 0.0}, {"refine_channels": -1},
-                                 {"fuse_max_gap": -1}, {"fuse_tolerance": 0.0}])
-def test_fill_refiner_and_fusion_settings_are_checked(bad):
-    with pytest.raises(CvdError, match="fill_|refine_channels|fuse_"):
+                                 {"fuse_max_gap": -1}, {"fuse_tolerance": 0.0}, {"anchor_weight": -0.5},
+                                 {"prior_weight": -1.0}])
+def test_fill_refiner_fusion_and_weight_settings_are_checked(bad):
+    with pytest.raises(CvdError, match="fill_|refine_channels|fuse_|_weight"):
         FinetuneConfig(**bad).validate()
 
 

@@ -79,6 +79,8 @@ class FinetuneConfig:
     precision: number format of the training passes: "auto" (bfloat16 autocast where the
     device computes it natively, see :func:`cvd.device.native_bf16`; float32 elsewhere), "bf16"
     or "fp32" (evaluation and the written depth are always float32);
+    max_flow_residual_px: stop (exit 3) before training when the flow's median residual to the
+    SfM geometry exceeds this (:func:`pose_flow_residual`; a wrong reconstruction; 0: no check);
     grad_clip: gradient-norm limit (0: off); diverge_factor: stop when an epoch's loss
     exceeds this times the starting loss; max_saturated: stop when more than this share
     of the depth sits at the network's bounds (the degenerate all-far solution, where the
@@ -114,6 +116,7 @@ class FinetuneConfig:
     grad_clip: float = 1.0
     diverge_factor: float = 10.0
     max_saturated: float = 0.5
+    max_flow_residual_px: float = 2.0
     seed: int = 0
 
     def validate(self) -> None:
@@ -356,11 +359,11 @@ FAR_MIN_RATIO = 2.0
 
 
 @torch.no_grad()
-def far_field_inverse_depth(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def flow_depth_fit(clip: ClipTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(N, H, W) joint least-squares inverse depth of each pixel over the flow of all its pairs
-    (:func:`cvd.geometry.inverse_depth_normal_terms`), its standard deviation and the number of
-    pair directions behind it. The flow noise behind the standard deviation is the pixel's own
-    residual per pair, at least ``far_sigma_px``."""
+    (:func:`cvd.geometry.inverse_depth_normal_terms`), the flow's RMS residual to that fit per
+    pair direction (working pixels), the fit's normal-equation weight and the number of pair
+    directions behind it."""
     aa, ab, bb, n = (torch.zeros_like(clip.prior) for _ in range(4))
     for p, (i, j) in enumerate(clip.pairs):
         for d, (a, b) in enumerate(((i, j), (j, i))):
@@ -372,8 +375,26 @@ def far_field_inverse_depth(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[tor
             n[a] += m.float()
     bb = bb.clamp_min(1e-12)
     residual = ((aa - ab**2 / bb).clamp_min(0) / (n - 1).clamp_min(1)).sqrt()
+    return ab / bb, residual, bb, n
+
+
+@torch.no_grad()
+def far_field_inverse_depth(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(N, H, W) least-squares inverse depth of each pixel (:func:`flow_depth_fit`), its
+    standard deviation and the number of pair directions behind it. The flow noise behind the
+    standard deviation is the pixel's own residual, at least ``far_sigma_px``."""
+    inverse_depth, residual, bb, n = flow_depth_fit(clip)
     sigma = torch.maximum(residual, torch.tensor(cfg.far_sigma_px * clip.flow_scale))
-    return ab / bb, sigma / bb.sqrt(), n
+    return inverse_depth, sigma / bb.sqrt(), n
+
+
+def pose_flow_residual(clip: ClipTensors) -> float:
+    """Median over the pixels seen in at least ``FAR_MIN_PAIRS`` pair directions of the flow's
+    RMS residual to the best depth along the SfM geometry (:func:`flow_depth_fit`), in pixels of
+    the stored flow: near the flow's own noise when the poses and intrinsics are right."""
+    _, residual, _, n = flow_depth_fit(clip)
+    seen = n >= FAR_MIN_PAIRS
+    return float(residual[seen].median()) / clip.flow_scale if seen.any() else float("nan")
 
 
 @torch.no_grad()
@@ -571,6 +592,14 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
     clip = ClipTensors(rec, store, prior, cfg, device)
+    residual = pose_flow_residual(clip)
+    if cfg.max_flow_residual_px > 0 and not residual <= cfg.max_flow_residual_px:
+        raise CvdError(f"the SfM cameras do not explain the optical flow: its median residual to the best depth "
+                       f"along the camera geometry is {residual:.2f} px (at most {cfg.max_flow_residual_px:g} px "
+                       "where the reconstruction is right), so the poses or the intrinsics are wrong",
+                       hint="give the intrinsics (--intrinsics), or try --set sfm.matching=exhaustive or another "
+                            "--set sfm.camera_model; the work folder is kept",
+                       code=EXIT_RECONSTRUCTION)
     scale = prior.scale
     dtype = autocast_dtype(cfg.precision, device)
     history: list[dict] = []
@@ -683,6 +712,6 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     ckpt_path.unlink(missing_ok=True)
     summary = {"pairs": P, "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),
                "initial": initial, "final": final, "history": history, "seconds": round(time.perf_counter() - t0, 2),
-               "fused_views": fused_views, "resumed": resumed is not None}
+               "flow_residual_px": round(residual, 3), "fused_views": fused_views, "resumed": resumed is not None}
     stage.finish(key, summary)
     return FinetuneResult(depth, summary), key

@@ -9,7 +9,7 @@ import torch
 from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
 from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, fuse_views, guided_fill,
-                          network_depth, triangulated_targets, warm_start_lr)
+                          network_depth, pose_flow_residual, triangulated_targets, warm_start_lr)
 from cvd.geometry import depth_seen_from_other_view, relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
 from cvd.synth import SynthConfig, render_clip
@@ -142,6 +142,20 @@ def test_view_fusion_averages_out_noise_and_keeps_what_disagrees(street_gt):
     assert ((fused[[4, 6]] - depth[[4, 6]]).abs() / depth[[4, 6]]).max() < 0.11  # nothing beyond the tolerance
     same, views = fuse_views(noisy, K, poses, 0, 0.1)
     assert torch.equal(same, noisy) and views == 1
+
+
+def test_pose_flow_residual_is_zero_for_exact_flow_and_grows_with_wrong_poses(street_gt):
+    clip, _ = street_gt
+    assert pose_flow_residual(clip) < 0.02  # exact flow: 0
+    turned = clip.poses.clone()
+    g = torch.Generator().manual_seed(0)
+    for k in range(len(turned)):
+        axis = torch.randn(3, generator=g)
+        angle = np.radians(0.5) * axis / axis.norm()
+        turn = torch.linalg.matrix_exp(torch.tensor([[0.0, -angle[2], angle[1]], [angle[2], 0, -angle[0]],
+                                                     [-angle[1], angle[0], 0]]))
+        turned[k, :3] = turn @ turned[k, :3]
+    assert pose_flow_residual(SimpleNamespace(**{**vars(clip), "poses": turned})) > 1.0  # 0.5 degree at 160x96: 1.6 px
 
 
 def test_a_resumed_guard_keeps_counting_its_restarts():

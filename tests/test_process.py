@@ -8,10 +8,10 @@ import open3d as o3d
 import pytest
 import torch
 
-from cvd.errors import EXIT_USAGE, CvdError
+from cvd.errors import EXIT_RECONSTRUCTION, EXIT_USAGE, CvdError
 from cvd.metrics import evaluate
 from cvd.pipeline import ProcessConfig, apply_settings, load_preset, preset_names, process
-from cvd.result import ResultFolder
+from cvd.result import Cameras, ResultFolder, read_json, write_json_atomic
 from cvd.synth import SynthConfig, render_clip
 
 FAST = {"finetune": {"warm_start_steps": 60, "epochs": 2, "resolution": 0.5}, "threads": 2}
@@ -122,6 +122,27 @@ def test_bad_inputs(clip_run, tmp_path):
         apply_settings(ProcessConfig(), {"finetune": {"epochs": "many"}}, "test")
     assert {"default", "paper"} <= set(preset_names())
     assert load_preset("paper").finetune.epochs == 20
+
+
+def test_a_wrong_reconstruction_stops_before_training(clip_run, tmp_path):
+    """SfM poses off by 1 degree each (as a failed map that still registers every frame): the
+    flow no longer fits the camera geometry, and fine-tuning stops with exit 3, nothing written."""
+    gt, result = clip_run
+    assert result.report["stages"]["finetune"]["flow_residual_px"] < 0.5
+    out = tmp_path / "out"
+    shutil.copytree(result.out / "work", out / "work", ignore=shutil.ignore_patterns("finetune", "export"))
+    path = out / "work" / "sfm" / "cameras.json"
+    cams = Cameras.from_json(read_json(path, "SfM cameras"))
+    rng = np.random.default_rng(0)
+    for f in cams.frames:
+        turn = np.eye(4)
+        turn[:3, :3] = cv2.Rodrigues(rng.normal(size=3) / np.sqrt(3) * np.radians(1.0))[0]
+        f.cam_from_world = turn @ f.cam_from_world
+    write_json_atomic(path, cams.to_json())
+    with pytest.raises(CvdError, match="do not explain the optical flow") as err:
+        process(gt.frames_dir, out, _fast_config(), resume=True, progress=False)
+    assert err.value.code == EXIT_RECONSTRUCTION
+    assert not (out / "report.json").exists() and not (out / "depth").exists()
 
 
 def test_cli_reuses_the_run_and_prints_a_summary(clip_run):

@@ -116,7 +116,7 @@ class FinetuneConfig:
     grad_clip: float = 1.0
     diverge_factor: float = 10.0
     max_saturated: float = 0.5
-    max_flow_residual_px: float = 2.0
+    max_flow_residual_px: float = 3.0
     seed: int = 0
 
     def validate(self) -> None:

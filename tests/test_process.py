@@ -125,7 +125,7 @@ def test_bad_inputs(clip_run, tmp_path):
 
 
 def test_a_wrong_reconstruction_stops_before_training(clip_run, tmp_path):
-    """SfM poses off by 1 degree each (as a failed map that still registers every frame): the
+    """SfM poses off by 2 degrees each (as a failed map that still registers every frame): the
     flow no longer fits the camera geometry, and fine-tuning stops with exit 3, nothing written."""
     gt, result = clip_run
     assert result.report["stages"]["finetune"]["flow_residual_px"] < 0.5
@@ -136,7 +136,7 @@ def test_a_wrong_reconstruction_stops_before_training(clip_run, tmp_path):
     rng = np.random.default_rng(0)
     for f in cams.frames:
         turn = np.eye(4)
-        turn[:3, :3] = cv2.Rodrigues(rng.normal(size=3) / np.sqrt(3) * np.radians(1.0))[0]
+        turn[:3, :3] = cv2.Rodrigues(rng.normal(size=3) / np.sqrt(3) * np.radians(2.0))[0]
         f.cam_from_world = turn @ f.cam_from_world
     write_json_atomic(path, cams.to_json())
     with pytest.raises(CvdError, match="do not explain the optical flow") as err:

@@ -440,8 +440,8 @@ def fuse_views(depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tenso
     the mean number of views behind a pixel (1: nothing fused)."""
     N = len(depth)
     total, count = depth.clone(), torch.ones_like(depth)
-    for gap in (2**k for k in range(max_gap.bit_length())):
-        if gap > max_gap or gap >= N:
+    for gap in (2**k for k in range(max_gap.bit_length())):  # powers of two up to max_gap
+        if gap >= N:
             break
         for a, b in ((slice(gap, N), slice(0, N - gap)), (slice(0, N - gap), slice(gap, N))):  # j = i - gap, i + gap
             z, valid = depth_seen_from_other_view(depth[a], depth[b], K[a], K[b],
@@ -449,8 +449,7 @@ def fuse_views(depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tenso
             agree = valid & ((z - depth[a]).abs() <= tolerance * depth[a])
             total[a] += torch.where(agree, z, 0.0)
             count[a] += agree.float()
-    fused, views = total / count, float(count.mean())
-    return fused, round(views, 3)
+    return total / count, round(float(count.mean()), 3)
 
 
 @torch.no_grad()
@@ -700,13 +699,12 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     size = (rec.cameras.height, rec.cameras.width)
     if depth.shape[-2:] != size:
         depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
-    fused_views = None
+    depth, fused_views = depth[:, 0].float().cpu(), None
     if cfg.fuse_max_gap > 0:
         cams = rec.cameras
-        depth, fused_views = fuse_views(depth[:, 0].float().cpu(), torch.from_numpy(cams.intrinsics()).float(),
+        depth, fused_views = fuse_views(depth, torch.from_numpy(cams.intrinsics()).float(),
                                         torch.from_numpy(cams.poses()).float(), cfg.fuse_max_gap, cfg.fuse_tolerance)
-        depth = depth[:, None]
-    depth = depth[:, 0].cpu().numpy().astype(np.float32)
+    depth = depth.numpy()
     np.save(stage.path / "depth.npy", depth)
     save_weights(model, stage.path / "weights.safetensors", {"architecture": type(model).__name__, "finetuned_on": str(rec.root)})
     ckpt_path.unlink(missing_ok=True)

@@ -94,7 +94,8 @@ class SfmConfig:
     frame whose camera centre is more than this many median steps off its neighbours' path is
     treated as unregistered (0: off; see :func:`pose_outliers`); tracks_per_view: the global
     mapper keeps the longest tracks until each frame sees this many (0: all tracks; see
-    DEFAULT_TRACKS_PER_VIEW)."""
+    DEFAULT_TRACKS_PER_VIEW); seed: random seed of COLMAP's RANSAC and mappers, so that a rerun
+    gives the same reconstruction (-1: a new one each run)."""
 
     camera_model: str = "auto"
     intrinsics: tuple[float, float, float, float] | None = None
@@ -111,6 +112,7 @@ class SfmConfig:
     max_interpolated_run: int = 5
     max_pose_jump: float = 10.0
     tracks_per_view: int = DEFAULT_TRACKS_PER_VIEW
+    seed: int = 0
 
 
 @dataclass
@@ -144,6 +146,8 @@ def _validate(cfg: SfmConfig) -> None:
         raise CvdError(f"unknown matching {cfg.matching!r}", hint=f"choose one of {', '.join(MATCHING)}")
     if cfg.camera_model not in CAMERA_MODELS:
         raise CvdError(f"unsupported camera model {cfg.camera_model!r}", hint=f"choose one of {', '.join(CAMERA_MODELS)}")
+    if cfg.seed < -1:
+        raise CvdError(f"sfm.seed must be >= 0, or -1 for a new seed each run, got {cfg.seed}")
     if cfg.tracks_per_view < 0:
         raise CvdError(f"sfm.tracks_per_view must be >= 0 (0: keep all tracks), got {cfg.tracks_per_view}")
     if cfg.mask_dir is not None and not Path(cfg.mask_dir).is_dir():
@@ -272,6 +276,7 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = threads
+        opts.random_seed = opts.mapper.random_seed = cfg.seed
         # global bundle adjustment less often (every 25 % growth instead of 10 %) and with fewer
         # refinements; one model only (the largest is kept anyway)
         opts.ba_global_frames_ratio = opts.ba_global_points_ratio = 1.25
@@ -287,6 +292,7 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
         return pycolmap.incremental_mapping(db, images, out, opts)
     opts = pycolmap.GlobalPipelineOptions()
     opts.num_threads = threads
+    opts.random_seed = opts.mapper.random_seed = cfg.seed
     if cfg.tracks_per_view > 0:
         opts.mapper.track_required_tracks_per_view = cfg.tracks_per_view
     if fixed_intrinsics:
@@ -317,17 +323,25 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads
     extraction.sift.max_num_features = cfg.max_features
+    # the images enter the database in frame order first: parallel extraction would number them in
+    # the order its threads finish, and the mappers' results depend on that numbering
+    pycolmap.Database.open(db).close()  # creates it
+    pycolmap.import_images(db, images, camera_mode=pycolmap.CameraMode.SINGLE, image_names=names, options=reader)
     pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = cfg.seed
     if cfg.matching == "exhaustive" or (cfg.matching == "auto" and len(names) <= cfg.exhaustive_max_frames):
-        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                                  device=pycolmap.Device.cpu)
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = cfg.overlap
         pairing.quadratic_overlap = False  # see MATCHING
-        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
     homography_fraction = _check_parallax(db, cfg, root)
 
     tried = {}

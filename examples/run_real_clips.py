@@ -46,7 +46,9 @@ def main() -> int:
         lines = [line for line in err.splitlines() if line.startswith(("cvd:", "hint:"))]
         if code == 0:
             lines = [line.strip() for line in p.stdout.splitlines() if line.strip().startswith(("frames", "loss"))]
-        ok = code == 0 or (code in (2, 3) and err.startswith("cvd: error:") and "Traceback" not in err)
+        # COLMAP may log to stderr before cvd's own one-line message
+        ok = code == 0 or (code in (2, 3) and any(line.startswith("cvd: error:") for line in err.splitlines())
+                           and "Traceback" not in err)
         bad += not ok
         print(f"{clip.name:18s} exit {code}  {time.time() - t0:6.1f} s  {'ok' if ok else 'FAILED'}  {' | '.join(lines)}",
               flush=True)

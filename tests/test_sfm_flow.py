@@ -52,6 +52,15 @@ def test_sequential_matching_gives_accurate_poses(room_run, tmp_path):
     assert m["ate_percent"] < 1.0
 
 
+def test_a_rerun_gives_the_same_reconstruction(room_run, tmp_path):
+    gt, result = room_run
+    again = process(gt.frames_dir, tmp_path / "out", stop_after="sfm", progress=False)
+    first, second = (ResultFolder(r.out).read_cameras() for r in (result, again))
+    assert [f.name for f in second.frames] == [f.name for f in first.frames]
+    assert np.abs(np.stack(second.poses()) - np.stack(first.poses())).max() < 1e-4
+    assert np.allclose([f.K for f in second.frames], [f.K for f in first.frames], rtol=1e-5)
+
+
 def test_distortion_shift_is_the_corner_displacement():
     import pycolmap  # cvd.sfm, imported above, has loaded cv2 first
 
@@ -205,6 +214,10 @@ def test_process_bad_inputs(tmp_path, room_run):
         cfg.sfm.tracks_per_view = -1
         process(gt.frames_dir, tmp_path / "o3", cfg, stop_after="sfm", progress=False)
     assert not (tmp_path / "o3" / "report.json").exists()
+    with pytest.raises(CvdError, match="sfm.seed"):
+        cfg = ProcessConfig()
+        cfg.sfm.seed = -2
+        process(gt.frames_dir, tmp_path / "o4", cfg, stop_after="sfm", progress=False)
 
 
 def test_real_short_clip_finishes_or_stops_cleanly(tmp_path):

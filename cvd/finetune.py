@@ -143,6 +143,9 @@ class FinetuneConfig:
             raise CvdError(f"finetune.fill_lambda must be >= 0 and fill_sigma_color > 0, got {self.fill_lambda} "
                            f"and {self.fill_sigma_color}", hint="the defaults are fill_lambda = 32 (0 turns the fill "
                            "off) and fill_sigma_color = 8")
+        if self.max_flow_residual_px < 0:
+            raise CvdError(f"finetune.max_flow_residual_px must be >= 0 (0: no camera check), got "
+                           f"{self.max_flow_residual_px}", hint="the default is 3 px")
         if self.far_sigma_px < 0 or self.far_sigmas < 0 or self.far_max_ratio <= FAR_MIN_RATIO:
             raise CvdError(f"finetune.far_sigma_px and far_sigmas must be >= 0 and finetune.far_max_ratio above "
                            f"{FAR_MIN_RATIO:g}, got {self.far_sigma_px}, {self.far_sigmas} and {self.far_max_ratio}",
@@ -268,7 +271,7 @@ def _combine(estimates: list[torch.Tensor], cfg: FinetuneConfig) -> tuple[torch.
 
 
 @torch.no_grad()
-def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig, fit: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(N, H, W) depth triangulated from the flow of each frame's pairs, and the trusted mask.
 
     Each pair up to ``triangulation_max_gap`` gives an estimate per pixel with at least
@@ -283,7 +286,8 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
     trusted depth). With the bound on, pixels where the prior scaled by its median ratio is
     beyond ``FAR_MIN_RATIO`` times that median are also no nearer than the scaled prior: a
     positive shift in the disparity fit would put them all nearer than 1 / shift (on the
-    rendered street 603 the sky at 350 m came out at 0.2x its depth).
+    rendered street 603 the sky at 350 m came out at 0.2x its depth). ``fit``: the clip's
+    :func:`flow_depth_fit` when the caller has it already.
     """
     N = len(clip.images)
     H, W = clip.prior.shape[-2:]
@@ -311,7 +315,7 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.
         z = transform_points(a_from_b, unproject_pixels(target[None], d_b[None], clip.K[b][None]))[0, ..., 2]
         ok = clip.masks[row] & (at(trusted_b) > 0.5) & (d_b > 0) & (z > 0)
         moved[a].append(torch.where(ok, z, nan))
-    far = far_field_bound(clip, cfg)
+    far = far_field_bound(clip, cfg, fit)
     target = clip.prior.clone()
     trusted = torch.zeros_like(target, dtype=torch.bool)
     for k in range(N):
@@ -379,36 +383,39 @@ def flow_depth_fit(clip: ClipTensors) -> tuple[torch.Tensor, torch.Tensor, torch
 
 
 @torch.no_grad()
-def far_field_inverse_depth(clip: ClipTensors, cfg: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(N, H, W) least-squares inverse depth of each pixel (:func:`flow_depth_fit`), its
-    standard deviation and the number of pair directions behind it. The flow noise behind the
-    standard deviation is the pixel's own residual, at least ``far_sigma_px``."""
-    inverse_depth, residual, bb, n = flow_depth_fit(clip)
+def far_field_inverse_depth(clip: ClipTensors, cfg: FinetuneConfig,
+                            fit: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(N, H, W) least-squares inverse depth of each pixel (:func:`flow_depth_fit`, or ``fit``
+    when given), its standard deviation and the number of pair directions behind it. The flow
+    noise behind the standard deviation is the pixel's own residual, at least ``far_sigma_px``."""
+    inverse_depth, residual, bb, n = fit or flow_depth_fit(clip)
     sigma = torch.maximum(residual, torch.tensor(cfg.far_sigma_px * clip.flow_scale))
     return inverse_depth, sigma / bb.sqrt(), n
 
 
-def pose_flow_residual(clip: ClipTensors) -> float:
+def pose_flow_residual(clip: ClipTensors, fit: tuple | None = None) -> float:
     """Median over the pixels seen in at least ``FAR_MIN_PAIRS`` pair directions of the flow's
-    RMS residual to the best depth along the SfM geometry (:func:`flow_depth_fit`), in pixels of
-    the stored flow: near the flow's own noise when the poses and intrinsics are right."""
-    _, residual, _, n = flow_depth_fit(clip)
+    RMS residual to the best depth along the SfM geometry (:func:`flow_depth_fit`, or ``fit`` when
+    given), in pixels of the stored flow: near the flow's own noise when the poses and intrinsics
+    are right."""
+    _, residual, _, n = fit or flow_depth_fit(clip)
     seen = n >= FAR_MIN_PAIRS
     return float(residual[seen].median()) / clip.flow_scale if seen.any() else float("nan")
 
 
 @torch.no_grad()
-def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig) -> torch.Tensor | None:
+def far_field_bound(clip: ClipTensors, cfg: FinetuneConfig, fit: tuple | None = None) -> torch.Tensor | None:
     """(N, H, W) lower bound on each pixel's depth from the flow of all its pairs, or None when off.
 
     Distant points (sky, the end of a street) have too little parallax to triangulate, but
     their flow still says how far they are at least: the least-squares inverse depth plus
     ``far_sigmas`` standard deviations (:func:`far_field_inverse_depth`) is an upper bound on
     the inverse depth. Pixels seen in fewer than ``FAR_MIN_PAIRS`` pair directions get 0 (no
-    bound); pixels whose bound on the inverse depth is not positive get infinity (callers cap it)."""
+    bound); pixels whose bound on the inverse depth is not positive get infinity (callers cap it).
+    ``fit``: as in :func:`far_field_inverse_depth`."""
     if cfg.far_sigma_px <= 0:
         return None
-    inverse_depth, std, n = far_field_inverse_depth(clip, cfg)
+    inverse_depth, std, n = far_field_inverse_depth(clip, cfg, fit)
     upper = inverse_depth + cfg.far_sigmas * std
     bound = torch.where(upper > 0, 1.0 / upper.clamp_min(1e-12), torch.full_like(upper, float("inf")))
     return torch.where(n >= FAR_MIN_PAIRS, bound, 0.0)
@@ -591,7 +598,8 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
     clip = ClipTensors(rec, store, prior, cfg, device)
-    residual = pose_flow_residual(clip)
+    fit = flow_depth_fit(clip)  # the camera check and the warm start's far-field bound share it
+    residual = pose_flow_residual(clip, fit)
     if cfg.max_flow_residual_px > 0 and not residual <= cfg.max_flow_residual_px:
         raise CvdError(f"the SfM cameras do not explain the optical flow: its median residual to the best depth "
                        f"along the camera geometry is {residual:.2f} px (at most {cfg.max_flow_residual_px:g} px "
@@ -618,7 +626,8 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
 
     steps = cfg.warm_start_steps
     if phase == "warm_start" and steps > 0:
-        target, trusted = triangulated_targets(clip, cfg)
+        target, trusted = triangulated_targets(clip, cfg, fit)
+        del fit  # (4, N, H, W) float32, not needed past the targets
         weight = torch.where(trusted, 1.0, cfg.prior_weight)
         log_target = torch.log(target.clamp_min(1e-3))
         N = len(clip.images)

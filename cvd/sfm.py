@@ -147,7 +147,8 @@ def _validate(cfg: SfmConfig) -> None:
     if cfg.camera_model not in CAMERA_MODELS:
         raise CvdError(f"unsupported camera model {cfg.camera_model!r}", hint=f"choose one of {', '.join(CAMERA_MODELS)}")
     if cfg.seed < -1:
-        raise CvdError(f"sfm.seed must be >= 0, or -1 for a new seed each run, got {cfg.seed}")
+        raise CvdError(f"sfm.seed must be >= 0, or -1 for a new seed each run, got {cfg.seed}",
+                       hint="the default is 0 (the same map on every run)")
     if cfg.tracks_per_view < 0:
         raise CvdError(f"sfm.tracks_per_view must be >= 0 (0: keep all tracks), got {cfg.tracks_per_view}")
     if cfg.mask_dir is not None and not Path(cfg.mask_dir).is_dir():

@@ -55,6 +55,12 @@ def test_fill_refiner_fusion_and_weight_settings_are_checked(bad):
         FinetuneConfig(**bad).validate()
 
 
+def test_a_negative_camera_check_threshold_is_refused():
+    with pytest.raises(CvdError, match="max_flow_residual_px"):
+        FinetuneConfig(max_flow_residual_px=-1.0).validate()
+    FinetuneConfig(max_flow_residual_px=0.0).validate()  # 0 turns the check off
+
+
 def test_warm_start_lr_warms_up_then_decays_to_five_percent():
     steps, peak = 300, 3e-3
     lrs = [warm_start_lr(s, steps, peak) for s in range(steps)]

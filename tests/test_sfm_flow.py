@@ -57,8 +57,10 @@ def test_a_rerun_gives_the_same_reconstruction(room_run, tmp_path):
     again = process(gt.frames_dir, tmp_path / "out", stop_after="sfm", progress=False)
     first, second = (ResultFolder(r.out).read_cameras() for r in (result, again))
     assert [f.name for f in second.frames] == [f.name for f in first.frames]
-    assert np.abs(np.stack(second.poses()) - np.stack(first.poses())).max() < 1e-4
-    assert np.allclose([f.K for f in second.frames], [f.K for f in first.frames], rtol=1e-5)
+    # The same map, not the same bits: the multi-threaded bundle adjustment can move the focal
+    # length by a few 1e-5 (0.0066 px seen in CI). A different map, as before seeding, moved poses by 0.077.
+    assert np.abs(np.stack(second.poses()) - np.stack(first.poses())).max() < 1e-3
+    assert np.allclose([f.K for f in second.frames], [f.K for f in first.frames], rtol=2e-4)
 
 
 def test_distortion_shift_is_the_corner_displacement():

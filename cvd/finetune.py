@@ -498,18 +498,16 @@ class LossSpikeGuard:
     """Rolls an optimisation back when its loss climbs.
 
     The mean loss of each window of ``window`` steps is compared with the best window's. Above
-    ``factor`` times it, the model and optimiser return to their state at the end of the last
-    window within ``keep`` times the best (the best one included) and ``lr_scale`` drops to a
-    third; after ``max_restarts`` such returns the run stops. (The rendered orbit 622 took the
-    warm start's peak rate of 3e-3 badly: its loss rose from 0.15 to 1.6 over 150 steps and the
-    network's output saturated for good. Healthy warm starts swing by up to 1.6x between windows
-    while the rate is high, e.g. room 621. Returning to the best window instead repeated every
-    step since it: up to 100 s of a run on a CPU without AMX, docs/pipeline.md.)"""
+    ``factor`` times it, the model and optimiser return to their state at the end of the best
+    window and ``lr_scale`` drops to a third; after ``max_restarts`` such returns the run stops.
+    (The rendered orbit 622 took the warm start's peak rate of 3e-3 badly: its loss rose from
+    0.15 to 1.6 over 150 steps and the network's output saturated for good. Healthy warm starts
+    swing by up to 1.6x between windows while the rate is high, e.g. room 621.)"""
 
     def __init__(self, model, opt, lr_scale: float = 1.0, restarts: int = 0, window: int = 25,
-                 factor: float = 3.0, keep: float = 1.5, max_restarts: int = 3):
+                 factor: float = 3.0, max_restarts: int = 3):
         self.model, self.opt, self.lr_scale = model, opt, lr_scale
-        self.window, self.factor, self.keep, self.max_restarts = window, factor, keep, max_restarts
+        self.window, self.factor, self.max_restarts = window, factor, max_restarts
         self.losses: list[float] = []
         self.best, self.saved, self.restarts = math.inf, None, restarts
 
@@ -519,8 +517,8 @@ class LossSpikeGuard:
         if len(self.losses) < self.window:
             return done
         mean, self.losses = sum(self.losses) / self.window, []
-        self.best = min(self.best, mean)
-        if mean <= self.keep * self.best:
+        if mean < self.best:
+            self.best = mean
             self.saved = (copy.deepcopy(self.model.state_dict()), copy.deepcopy(self.opt.state_dict()), done)
         elif mean > self.factor * self.best and self.saved is not None:
             if self.restarts == self.max_restarts:

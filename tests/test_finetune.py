@@ -72,10 +72,10 @@ def test_warm_start_lr_warms_up_then_decays_to_five_percent():
     assert max(short) == pytest.approx(peak * 20 / 150) and short[-1] < 0.1 * max(short)
 
 
-def test_loss_spike_guard_rolls_back_to_the_last_healthy_window_at_a_third_of_the_rate():
+def test_loss_spike_guard_rolls_back_to_the_best_window_at_a_third_of_the_rate():
     model = torch.nn.Linear(3, 1)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    guard = LossSpikeGuard(model, opt, window=5, factor=2.0, keep=1.5, max_restarts=1)
+    guard = LossSpikeGuard(model, opt, window=5, factor=1.5, max_restarts=1)
 
     def steps(losses, start):
         done = start
@@ -86,17 +86,16 @@ def test_loss_spike_guard_rolls_back_to_the_last_healthy_window_at_a_third_of_th
         return done
 
     assert steps([1.0] * 5 + [0.8] * 5, 0) == 10  # improving windows: no rollback
-    assert steps([1.1] * 5, 10) == 15  # worse than the best, within 1.5x: healthy, the state to return to
-    healthy = {k: v.clone() for k, v in model.state_dict().items()}
-    assert steps([1.3] * 5, 15) == 20  # above 1.5x, within 2x: go on, but not a state to return to
-    assert torch.equal(opt.state_dict()["state"][0]["step"], torch.tensor(20.0))
-    assert steps([1.7] * 5, 20) == 15  # above 2 x 0.8: back to the end of the last healthy window
+    best = {k: v.clone() for k, v in model.state_dict().items()}
+    assert steps([1.1] * 5, 10) == 15  # worse than the best, within 1.5x: go on
+    assert torch.equal(opt.state_dict()["state"][0]["step"], torch.tensor(15.0))
+    assert steps([1.3] * 5, 15) == 10  # above 1.5 x 0.8: back to the end of the best window
     assert guard.restarts == 1 and guard.lr_scale == pytest.approx(1 / 3)
     for k, v in model.state_dict().items():
-        torch.testing.assert_close(v, healthy[k])
-    assert torch.equal(opt.state_dict()["state"][0]["step"], torch.tensor(15.0))
+        torch.testing.assert_close(v, best[k])
+    assert torch.equal(opt.state_dict()["state"][0]["step"], torch.tensor(10.0))
     with pytest.raises(CvdError, match="climbed again") as err:
-        steps([1.7] * 5, 15)
+        steps([1.3] * 5, 10)
     assert err.value.code == 3
 
 

@@ -71,9 +71,10 @@ class FinetuneConfig:
     :func:`far_field_bound`); fill_lambda / fill_sigma_color: smoothness and colour scale (0-255) of
     the image-guided fill of untrusted pixels from trusted ones (:func:`guided_fill`; 0: the fitted
     prior alone); prior_weight: warm-start weight of untrusted pixels;
-    fuse_max_gap / fuse_tolerance: the written depth of each frame is averaged with its
-    neighbours' at gaps 1, 2, 4 ... up to fuse_max_gap frames, moved into it with the camera
-    poses, where they agree with it within fuse_tolerance (relative; :func:`fuse_views`; 0: off);
+    fuse_max_gap / fuse_tolerance / fuse_rounds: the written depth of each frame is averaged with
+    its neighbours' at gaps 1, 2, 4 ... up to fuse_max_gap frames, moved into it with the camera
+    poses, where they agree with it within fuse_tolerance (relative; :func:`fuse_views`; 0: off),
+    and that fuse_rounds times over, each round on the previous round's depth;
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
     precision: number format of the training passes: "auto" (bfloat16 autocast where the
@@ -107,8 +108,9 @@ class FinetuneConfig:
     fill_lambda: float = 32.0
     fill_sigma_color: float = 8.0
     prior_weight: float = 0.1
-    fuse_max_gap: int = 8
+    fuse_max_gap: int = 16
     fuse_tolerance: float = 0.1
+    fuse_rounds: int = 3
     refine_channels: int = 16
     anchor_weight: float = 0.0
     smoothness_weight: float = 0.0
@@ -135,10 +137,11 @@ class FinetuneConfig:
         negative = [f"{name} = {value}" for name, value in weights.items() if value < 0]
         if negative:
             raise CvdError(f"finetune loss weights must be >= 0 (0: off), got {', '.join(negative)}")
-        if self.fuse_max_gap < 0 or not 0 < self.fuse_tolerance < 1:
-            raise CvdError(f"finetune.fuse_max_gap must be >= 0 and fuse_tolerance between 0 and 1, got "
-                           f"{self.fuse_max_gap} and {self.fuse_tolerance}",
-                           hint="the defaults are fuse_max_gap = 8 (0 turns the fusion off) and fuse_tolerance = 0.1")
+        if self.fuse_max_gap < 0 or not 0 < self.fuse_tolerance < 1 or self.fuse_rounds < 1:
+            raise CvdError(f"finetune.fuse_max_gap must be >= 0, fuse_tolerance between 0 and 1 and fuse_rounds "
+                           f">= 1, got {self.fuse_max_gap}, {self.fuse_tolerance} and {self.fuse_rounds}",
+                           hint="the defaults are fuse_max_gap = 16 (0 turns the fusion off), fuse_tolerance = 0.1 "
+                                "and fuse_rounds = 3")
         if self.fill_lambda < 0 or self.fill_sigma_color <= 0:
             raise CvdError(f"finetune.fill_lambda must be >= 0 and fill_sigma_color > 0, got {self.fill_lambda} "
                            f"and {self.fill_sigma_color}", hint="the defaults are fill_lambda = 32 (0 turns the fill "
@@ -439,24 +442,28 @@ def fit_inverse_depth(prior: torch.Tensor, depth: torch.Tensor, mask: torch.Tens
 
 @torch.no_grad()
 def fuse_views(depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, max_gap: int,
-               tolerance: float) -> tuple[torch.Tensor, float]:
+               tolerance: float, rounds: int = 1) -> tuple[torch.Tensor, float]:
     """Each frame's (N, H, W) depth averaged with the depth of the frames 1, 2, 4 ... ``max_gap``
     before and after it, moved into its camera (:func:`cvd.geometry.depth_seen_from_other_view`;
     K: (N, 3, 3), cam_from_world: (N, 4, 4)), on the pixels where that agrees with its own within
-    ``tolerance`` (relative), so occlusions and depth edges keep their own depth. Also returns
-    the mean number of views behind a pixel (1: nothing fused)."""
+    ``tolerance`` (relative), so occlusions and depth edges keep their own depth; ``rounds`` times,
+    each round on the last one's result, so agreement also spreads beyond ``max_gap``. Also returns
+    the mean number of views behind a pixel in the last round (1: nothing fused)."""
     N = len(depth)
-    total, count = depth.clone(), torch.ones_like(depth)
-    for gap in (2**k for k in range(max_gap.bit_length())):  # powers of two up to max_gap
-        if gap >= N:
-            break
-        for a, b in ((slice(gap, N), slice(0, N - gap)), (slice(0, N - gap), slice(gap, N))):  # j = i - gap, i + gap
-            z, valid = depth_seen_from_other_view(depth[a], depth[b], K[a], K[b],
-                                                  relative_pose(cam_from_world[a], cam_from_world[b]))
-            agree = valid & ((z - depth[a]).abs() <= tolerance * depth[a])
-            total[a] += torch.where(agree, z, 0.0)
-            count[a] += agree.float()
-    return total / count, round(float(count.mean()), 3)
+    count = torch.ones_like(depth)
+    for _ in range(rounds if max_gap > 0 else 0):
+        total, count = depth.clone(), torch.ones_like(depth)
+        for gap in (2**k for k in range(max_gap.bit_length())):  # powers of two up to max_gap
+            if gap >= N:
+                break
+            for a, b in ((slice(gap, N), slice(0, N - gap)), (slice(0, N - gap), slice(gap, N))):  # j = i -/+ gap
+                z, valid = depth_seen_from_other_view(depth[a], depth[b], K[a], K[b],
+                                                      relative_pose(cam_from_world[a], cam_from_world[b]))
+                agree = valid & ((z - depth[a]).abs() <= tolerance * depth[a])
+                total[a] += torch.where(agree, z, 0.0)
+                count[a] += agree.float()
+        depth = total / count
+    return depth, round(float(count.mean()), 3)
 
 
 @torch.no_grad()
@@ -712,7 +719,8 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     if cfg.fuse_max_gap > 0:
         cams = rec.cameras
         depth, fused_views = fuse_views(depth, torch.from_numpy(cams.intrinsics()).float(),
-                                        torch.from_numpy(cams.poses()).float(), cfg.fuse_max_gap, cfg.fuse_tolerance)
+                                        torch.from_numpy(cams.poses()).float(), cfg.fuse_max_gap, cfg.fuse_tolerance,
+                                        cfg.fuse_rounds)
     depth = depth.numpy()
     np.save(stage.path / "depth.npy", depth)
     save_weights(model, stage.path / "weights.safetensors", {"architecture": type(model).__name__, "finetuned_on": str(rec.root)})

@@ -48,7 +48,7 @@ def test_guided_fill_gives_untrusted_pixels_the_depth_of_their_colour():
 
 
 @pytest.mark.parametrize("bad", [{"fill_lambda": -1.0}, {"fill_sigma_color": 0.0}, {"refine_channels": -1},
-                                 {"fuse_max_gap": -1}, {"fuse_tolerance": 0.0}, {"anchor_weight": -0.5},
+                                 {"fuse_max_gap": -1}, {"fuse_tolerance": 0.0}, {"fuse_rounds": 0}, {"anchor_weight": -0.5},
                                  {"prior_weight": -1.0}])
 def test_fill_refiner_fusion_and_weight_settings_are_checked(bad):
     with pytest.raises(CvdError, match="fill_|refine_channels|fuse_|_weight"):
@@ -139,6 +139,9 @@ def test_view_fusion_averages_out_noise_and_keeps_what_disagrees(street_gt):
     fused, _ = fuse_views(noisy, K, poses, 4, 0.1)
     error = lambda d: ((d - depth).abs() / depth).mean()
     assert error(fused) < 0.6 * error(noisy)
+    again, _ = fuse_views(noisy, K, poses, 4, 0.1, rounds=3)  # later rounds average the averages further
+    assert error(again) < 0.8 * error(fused)
+    assert torch.equal(fuse_views(fused, K, poses, 4, 0.1)[0], fuse_views(noisy, K, poses, 4, 0.1, rounds=2)[0])
     wrong = depth.clone()
     wrong[5, 20:40, 60:100] *= 2
     fused, _ = fuse_views(wrong, K, poses, 4, 0.1)

@@ -475,6 +475,15 @@ def _predict_all(model, clip: ClipTensors, scale: float) -> torch.Tensor:
     return depth
 
 
+def predict_at(model, clip: ClipTensors, scale: float, size: tuple[int, int]) -> torch.Tensor:
+    """(N, H, W) float32 CPU depth of every frame at ``size`` (H, W), bilinearly upsampled from the
+    working resolution, before any view fusion."""
+    depth = _predict_all(model, clip, scale)[:, None]
+    if depth.shape[-2:] != size:
+        depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
+    return depth[:, 0].float().cpu()
+
+
 def _evaluate(model, clip: ClipTensors, scale: float, cfg: FinetuneConfig) -> dict:
     """Mean spatial and disparity loss over all kept pairs (no gradients)."""
     depth = _predict_all(model, clip, scale)
@@ -711,11 +720,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     final = _evaluate(model, clip, scale, cfg)
     history.append({"phase": "final", "losses": final})
 
-    depth = _predict_all(model, clip, scale)[:, None]
-    size = (rec.cameras.height, rec.cameras.width)
-    if depth.shape[-2:] != size:
-        depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
-    depth, fused_views = depth[:, 0].float().cpu(), None
+    depth, fused_views = predict_at(model, clip, scale, (rec.cameras.height, rec.cameras.width)), None
     if cfg.fuse_max_gap > 0:
         cams = rec.cameras
         depth, fused_views = fuse_views(depth, torch.from_numpy(cams.intrinsics()).float(),

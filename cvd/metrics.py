@@ -229,21 +229,24 @@ def _gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tu
             geometry.rescale_intrinsics(K, (W, H), (width, height)))
 
 
-def _match(pred: ResultFolder, gt: ResultFolder) -> _Matched:
+def _match(pred: ResultFolder, gt: ResultFolder, depth: np.ndarray | None = None) -> _Matched:
     pc, gc = pred.read_cameras(), gt.read_cameras()
+    if depth is not None and depth.shape != (len(pc.frames), pc.height, pc.width):
+        raise CvdError(f"depth has shape {depth.shape}, cameras.json says {len(pc.frames)}x{pc.height}x{pc.width}")
     if abs(pc.width / pc.height - gc.width / gc.height) > 0.01 * gc.width / gc.height:
         raise CvdError(
             f"aspect ratios differ: prediction {pc.width}x{pc.height}, ground truth {gc.width}x{gc.height}",
             hint="evaluate results whose frames cover the same field of view",
         )
     by_index = {f.source_index: f for f in gc.frames}
+    given = {f.name: d for f, d in zip(pc.frames, depth)} if depth is not None else {}
     pairs = [(pf, by_index[pf.source_index]) for pf in pc.frames if pf.source_index in by_index]
     if len(pairs) < 2:
         raise CvdError("fewer than 2 frames of the prediction match ground-truth frames by source_index",
                        hint="compare results made from the same clip")
     pd, gd, Ks = [], [], []
     for pf, gf in pairs:
-        p = pred.read_depth(pf.name)
+        p = given[pf.name] if given else pred.read_depth(pf.name)
         if p.shape != (pc.height, pc.width):
             raise CvdError(f"depth {pf.name} has shape {p.shape}, cameras.json says {pc.height}x{pc.width}")
         g, K = _gt_on_grid(gt.read_depth(gf.name), gf.K, pc.width, pc.height)
@@ -254,18 +257,19 @@ def _match(pred: ResultFolder, gt: ResultFolder) -> _Matched:
                     np.stack([p.cam_from_world for p, _ in pairs]), np.array([p.registered for p, _ in pairs]))
 
 
-def evaluate(pred_dir, gt_dir) -> dict:
-    """All metrics of a result folder against a ground-truth folder."""
+def evaluate(pred_dir, gt_dir, depth: np.ndarray | None = None) -> dict:
+    """All metrics of a result folder against a ground-truth folder; ``depth`` (N, H, W), in the
+    order of the result's cameras, is scored in place of the result's own depth maps."""
     pred, gt = ResultFolder(pred_dir).require(), ResultFolder(gt_dir).require()
-    m = _match(pred, gt)
-    depth = depth_metrics(m.pred_depth, m.gt_depth)
-    scaled = [p * depth["scale"] for p in m.pred_depth]
+    m = _match(pred, gt, depth)
+    errors = depth_metrics(m.pred_depth, m.gt_depth)
+    scaled = [p * errors["scale"] for p in m.pred_depth]
     consistency = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses)
     n_gt = len(gt.read_cameras().frames)
     poses = {"registered_fraction": float(m.registered.sum()) / n_gt}
     if m.registered.sum() >= 3:
         poses.update(pose_metrics(m.pred_poses[m.registered], m.gt_poses[m.registered]))
-    return {"frames": len(m.pred_depth), "depth": depth, "consistency": consistency, "poses": poses}
+    return {"frames": len(m.pred_depth), "depth": errors, "consistency": consistency, "poses": poses}
 
 
 def format_table(metrics: dict, by_depth: bool = False) -> str:

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from cvd.errors import CvdError
 from cvd.metrics import depth_bands, evaluate, pooled_depths, pose_metrics, umeyama
 from cvd.result import copy_frames
 from cvd.synth.camera import rotation
@@ -25,6 +26,16 @@ def test_global_scale_is_removed(room_clip, tmp_path):
     assert m["depth"]["scale"] == pytest.approx(1 / 3.7, rel=1e-6)
     assert m["depth"]["sequence"]["abs_rel"] < 1e-6
     assert m["consistency"]["mean"] < 1e-3
+
+
+def test_depth_given_in_place_of_the_result_s_own(room_clip):
+    gt = np.stack([room_clip.read_depth(f.name) for f in room_clip.read_cameras().frames])
+    wrong = gt.copy()
+    wrong[3] *= 1.5
+    m = evaluate(room_clip.root, room_clip.root, depth=wrong)
+    assert m["depth"]["abs_rel_by_frame"][3] > 0.3 and m["consistency"]["mean"] > 0.01
+    with pytest.raises(CvdError, match="shape"):
+        evaluate(room_clip.root, room_clip.root, depth=gt[:5])
 
 
 def test_per_frame_scale_is_flicker(room_clip, tmp_path):

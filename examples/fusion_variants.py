@@ -1,0 +1,70 @@
+"""View fusion settings scored on one fine-tuned run, without fine-tuning again.
+
+    python examples/fusion_variants.py runs/s18/orbit_692_60f 1:8 3:16 3:16:0.05
+
+Reads a `cvd bench` / `examples/bench_process.py` clip folder (its `default/work` stages and
+`gt/`), predicts every frame's depth again with the fine-tuned weights in
+`default/work/finetune`, before any fusion, and scores it unfused and fused with each
+ROUNDS:MAX_GAP[:TOLERANCE] variant (:func:`cvd.finetune.fuse_views`; tolerance 0.1 unless
+given) against the ground truth: AbsRel and δ1 with one scale per sequence, the consistency
+error overall and per gap, and the fusion's time.
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from cvd.finetune import ClipTensors, FinetuneConfig, fuse_views, predict_at
+from cvd.flow import FlowStore
+from cvd.metrics import evaluate
+from cvd.models.weights import load_into
+from cvd.prior import PriorDepth, build_prior
+from cvd.result import ResultFolder
+from cvd.sfm import Reconstruction
+
+
+def variant(text: str) -> tuple[int, int, float]:
+    parts = text.split(":")
+    if len(parts) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"expected ROUNDS:MAX_GAP[:TOLERANCE], got {text!r}")
+    rounds, gap, tol = int(parts[0]), int(parts[1]), float(parts[2]) if len(parts) == 3 else 0.1
+    if rounds < 1 or gap < 1 or not 0 < tol < 1:
+        raise argparse.ArgumentTypeError(f"rounds and max gap must be >= 1 and the tolerance in (0, 1): {text!r}")
+    return rounds, gap, tol
+
+
+def line(name: str, m: dict) -> str:
+    seq, c = m["depth"]["sequence"], m["consistency"]
+    gaps = " / ".join(f"{v:.4f}" for v in c["per_gap"].values())
+    return f"{name:<22} AbsRel {seq['abs_rel']:.4f}  δ1 {seq['delta1']:.3f}  consistency {c['mean']:.4f} (gaps {gaps})"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("clip", type=Path, help="a clip folder of a benchmark run (holds default/ and gt/)")
+    parser.add_argument("variants", nargs="+", type=variant, help="ROUNDS:MAX_GAP[:TOLERANCE]")
+    args = parser.parse_args()
+    run, gt = args.clip / "default", args.clip / "gt"
+    work = run / "work"
+    prior = PriorDepth.load(work / "prior")
+    rec = Reconstruction.load(work / "sfm")
+    clip = ClipTensors(rec, FlowStore(work / "flow"), prior, FinetuneConfig(), "cpu")
+    model = build_prior(json.loads((run / "report.json").read_text())["config"]["prior"]["name"])
+    load_into(model, work / "finetune" / "weights.safetensors")
+    depth = predict_at(model, clip, prior.scale, (rec.cameras.height, rec.cameras.width))
+    print(line("unfused", evaluate(run, gt, depth.numpy())))
+    cams = ResultFolder(run).read_cameras()
+    K, poses = torch.from_numpy(cams.intrinsics()).float(), torch.from_numpy(cams.poses()).float()
+    for rounds, gap, tol in args.variants:
+        t0 = time.perf_counter()
+        fused, views = fuse_views(depth, K, poses, gap, tol, rounds)
+        seconds = time.perf_counter() - t0
+        print(line(f"{rounds} x gaps 1-{gap}, {tol:g}", evaluate(run, gt, fused.numpy())) +
+              f"  views {views:.1f}, {seconds:.1f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -257,14 +257,15 @@ def _match(pred: ResultFolder, gt: ResultFolder, depth: np.ndarray | None = None
                     np.stack([p.cam_from_world for p, _ in pairs]), np.array([p.registered for p, _ in pairs]))
 
 
-def evaluate(pred_dir, gt_dir, depth: np.ndarray | None = None) -> dict:
+def evaluate(pred_dir, gt_dir, depth: np.ndarray | None = None, gaps=CONSISTENCY_GAPS) -> dict:
     """All metrics of a result folder against a ground-truth folder; ``depth`` (N, H, W), in the
-    order of the result's cameras, is scored in place of the result's own depth maps."""
+    order of the result's cameras, is scored in place of the result's own depth maps; ``gaps``:
+    the frame gaps of the consistency error."""
     pred, gt = ResultFolder(pred_dir).require(), ResultFolder(gt_dir).require()
     m = _match(pred, gt, depth)
     errors = depth_metrics(m.pred_depth, m.gt_depth)
     scaled = [p * errors["scale"] for p in m.pred_depth]
-    consistency = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses)
+    consistency = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses, gaps)
     n_gt = len(gt.read_cameras().frames)
     poses = {"registered_fraction": float(m.registered.sum()) / n_gt}
     if m.registered.sum() >= 3:

@@ -4,10 +4,11 @@
 
 Reads a `cvd bench` / `examples/bench_process.py` clip folder (its `default/work` stages and
 `gt/`), predicts every frame's depth again with the fine-tuned weights in
-`default/work/finetune`, before any fusion, and scores it unfused and fused with each
+`default/work/finetune` (and the run's own fine-tuning settings), before any fusion, and scores it unfused and fused with each
 ROUNDS:MAX_GAP[:TOLERANCE] variant (:func:`cvd.finetune.fuse_views`; tolerance 0.1 unless
 given) against the ground truth: AbsRel and δ1 with one scale per sequence, the consistency
-error overall and per gap, and the fusion's time.
+error overall and per gap (1 / 4 / 16, as `cvd eval`), the same error at gaps 3 / 24 / 32, which
+no fusion round pairs directly, and the fusion's time.
 """
 
 import argparse
@@ -36,10 +37,16 @@ def variant(text: str) -> tuple[int, int, float]:
     return rounds, gap, tol
 
 
-def line(name: str, m: dict) -> str:
+UNFUSED_GAPS = (3, 24, 32)
+
+
+def line(name: str, run: Path, gt: Path, depth: torch.Tensor) -> str:
+    m = evaluate(run, gt, depth.numpy())
     seq, c = m["depth"]["sequence"], m["consistency"]
-    gaps = " / ".join(f"{v:.4f}" for v in c["per_gap"].values())
-    return f"{name:<22} AbsRel {seq['abs_rel']:.4f}  δ1 {seq['delta1']:.3f}  consistency {c['mean']:.4f} (gaps {gaps})"
+    other = evaluate(run, gt, depth.numpy(), UNFUSED_GAPS)["consistency"]
+    gaps = lambda c: " / ".join(f"{v:.4f}" for v in c["per_gap"].values())
+    return (f"{name:<22} AbsRel {seq['abs_rel']:.4f}  δ1 {seq['delta1']:.3f}  consistency {c['mean']:.4f} "
+            f"(gaps {gaps(c)}; gaps 3 / 24 / 32: {gaps(other)})")
 
 
 def main() -> None:
@@ -48,22 +55,21 @@ def main() -> None:
     parser.add_argument("variants", nargs="+", type=variant, help="ROUNDS:MAX_GAP[:TOLERANCE]")
     args = parser.parse_args()
     run, gt = args.clip / "default", args.clip / "gt"
-    work = run / "work"
+    work, config = run / "work", json.loads((run / "report.json").read_text())["config"]
     prior = PriorDepth.load(work / "prior")
     rec = Reconstruction.load(work / "sfm")
-    clip = ClipTensors(rec, FlowStore(work / "flow"), prior, FinetuneConfig(), "cpu")
-    model = build_prior(json.loads((run / "report.json").read_text())["config"]["prior"]["name"])
+    clip = ClipTensors(rec, FlowStore(work / "flow"), prior, FinetuneConfig(**config["finetune"]), "cpu")
+    model = build_prior(config["prior"]["name"])
     load_into(model, work / "finetune" / "weights.safetensors")
     depth = predict_at(model, clip, prior.scale, (rec.cameras.height, rec.cameras.width))
-    print(line("unfused", evaluate(run, gt, depth.numpy())))
+    print(line("unfused", run, gt, depth))
     cams = ResultFolder(run).read_cameras()
     K, poses = torch.from_numpy(cams.intrinsics()).float(), torch.from_numpy(cams.poses()).float()
     for rounds, gap, tol in args.variants:
         t0 = time.perf_counter()
         fused, views = fuse_views(depth, K, poses, gap, tol, rounds)
         seconds = time.perf_counter() - t0
-        print(line(f"{rounds} x gaps 1-{gap}, {tol:g}", evaluate(run, gt, fused.numpy())) +
-              f"  views {views:.1f}, {seconds:.1f} s")
+        print(line(f"{rounds} x gaps 1-{gap}, {tol:g}", run, gt, fused) + f"  views {views:.1f}, {seconds:.1f} s")
 
 
 if __name__ == "__main__":

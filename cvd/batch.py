@@ -256,7 +256,7 @@ def run_batch(in_dir: Path, out_dir: Path, cfg: BatchConfig, progress: bool = Tr
     config = load_preset(cfg.preset)  # checks the preset and the overrides before any clip runs
     for text in cfg.overrides:
         apply_settings(config, parse_override(text), f"--set {text}")
-    config.finetune.validate()
+    config.validate()
     config_hash = settings_hash(config)
     clips, skipped_inputs = find_clips(in_dir)
     if not clips:

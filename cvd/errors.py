@@ -15,3 +15,11 @@ class CvdError(Exception):
         self.message = message
         self.hint = hint
         self.code = code
+
+
+def check_settings(section: str, checks: list[tuple[str, object, bool, str]]) -> None:
+    """Raise one CvdError naming each setting of ``section`` whose check fails; ``checks``:
+    (name, value, ok, requirement), e.g. ("overlap", 0, False, ">= 1")."""
+    bad = [f"{section}.{name} must be {need}, got {value!r}" for name, value, ok, need in checks if not ok]
+    if bad:
+        raise CvdError("; ".join(bad), hint="docs/presets.md lists every setting with its default")

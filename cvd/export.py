@@ -15,7 +15,7 @@ import open3d as o3d
 import torch
 from tqdm import tqdm
 
-from .errors import CvdError
+from .errors import CvdError, check_settings
 from .geometry import transform_points, unproject
 from .result import Cameras, ResultFolder
 
@@ -39,6 +39,22 @@ class ExportConfig:
     voxel_size: float | None = None
     outlier_neighbors: int = 20
     outlier_std: float = 2.0
+
+    def validate(self) -> None:
+        """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
+        lo, hi = self.vis_percentiles if len(self.vis_percentiles) == 2 else (0, -1)
+        positive_or_none = lambda v: v is None or v > 0
+        check_settings("export", [
+            ("vis_percentiles", self.vis_percentiles, 0 <= lo < hi <= 100, "two percentiles 0 <= low < high <= 100"),
+            ("video_fps", self.video_fps, positive_or_none(self.video_fps), "none or > 0"),
+            ("point_stride", self.point_stride, self.point_stride >= 1, ">= 1"),
+            ("frame_stride", self.frame_stride, self.frame_stride >= 1, ">= 1"),
+            ("max_depth", self.max_depth, positive_or_none(self.max_depth), "none or > 0"),
+            ("max_depth_percentile", self.max_depth_percentile, 0 < self.max_depth_percentile <= 100, "in (0, 100]"),
+            ("voxel_size", self.voxel_size, positive_or_none(self.voxel_size), "none or > 0"),
+            ("outlier_neighbors", self.outlier_neighbors, self.outlier_neighbors >= 0, ">= 0 (0: off)"),
+            ("outlier_std", self.outlier_std, self.outlier_std > 0, "> 0"),
+        ])
 
 
 def colorize(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -181,6 +197,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 def run(result: ResultFolder, cameras: Cameras, images: list[np.ndarray], prior: np.ndarray, final: np.ndarray,
         cfg: ExportConfig, fps: float, progress: bool = True) -> dict:
     """Write depth/, depth_vis/, depth.mp4 and pointcloud.ply into ``result``; returns a summary."""
+    cfg.validate()
     lo, hi = inverse_depth_range(final, cfg.vis_percentiles)
     vis_dir = result.root / "depth_vis"
     vis_dir.mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .cache import StageDir, fingerprint
-from .errors import CvdError
+from .errors import CvdError, check_settings
 from .result import read_json, write_json_atomic
 from .sfm import Reconstruction
 
@@ -46,6 +46,16 @@ class FlowConfig:
     epipolar_px: float = 2.0
     use_masks: bool = True
     moving_per_frame: bool = True
+
+    def validate(self) -> None:
+        """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
+        if self.method not in METHODS:
+            raise CvdError(f"unknown flow method {self.method!r}", hint=f"choose one of {', '.join(METHODS)}")
+        if self.dis_preset not in DIS_PRESETS:
+            raise CvdError(f"unknown DIS preset {self.dis_preset!r}", hint=f"choose one of {', '.join(DIS_PRESETS)}")
+        check_settings("flow", [("fb_abs_px", self.fb_abs_px, self.fb_abs_px > 0, "> 0"),
+                                ("fb_rel", self.fb_rel, self.fb_rel >= 0, ">= 0"),
+                                ("epipolar_px", self.epipolar_px, self.epipolar_px > 0, "> 0")])
 
 
 @dataclass
@@ -140,13 +150,6 @@ def _user_masks(rec: Reconstruction, size: tuple[int, int]) -> list[np.ndarray |
     return out
 
 
-def _validate(cfg: FlowConfig) -> None:
-    if cfg.method not in METHODS:
-        raise CvdError(f"unknown flow method {cfg.method!r}", hint=f"choose one of {', '.join(METHODS)}")
-    if cfg.dis_preset not in DIS_PRESETS:
-        raise CvdError(f"unknown DIS preset {cfg.dis_preset!r}", hint=f"choose one of {', '.join(DIS_PRESETS)}")
-
-
 def pair_masks(flow_ij, flow_ji, cam_i, cam_j, cfg: FlowConfig, user_i=None, user_j=None):
     """Validity masks of both directions of one pair, and for each direction the
     pixels whose flow is self-consistent but off its epipolar line (likely moving)."""
@@ -178,7 +181,7 @@ def _save_pair(root: Path, i: int, j: int, f_ij, f_ji, m_ij, m_ji) -> None:
 def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: FlowConfig, upstream_key: str,
         progress: bool = True) -> tuple[FlowStore, str]:
     """Run (or reuse) the flow stage."""
-    _validate(cfg)
+    cfg.validate()
     stage = StageDir(work, "flow")
     key = fingerprint("flow", cfg, upstream_key)
     if stage.is_done(key):

@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .cache import StageDir, fingerprint
-from .errors import CvdError
+from .errors import CvdError, check_settings
 from .result import frame_name, read_json, write_json_atomic
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
@@ -49,6 +49,22 @@ class FramesConfig:
     folder_fps: float = 30.0
     min_frames: int = 2
     duplicate_fraction: float = 0.002
+
+    def validate(self) -> None:
+        """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
+        if self.fps is not None and self.fps <= 0:
+            raise CvdError(f"--fps must be positive, got {self.fps}")
+        if self.max_frames is not None and self.max_frames < self.min_frames:
+            raise CvdError(f"--max-frames must be at least {self.min_frames}, got {self.max_frames}")
+        if self.start is not None and self.end is not None and self.end <= self.start:
+            raise CvdError(f"--end ({self.end}) must be after --start ({self.start})")
+        check_settings("frames", [
+            ("sfm_long_side", self.sfm_long_side, self.sfm_long_side >= 64, ">= 64"),
+            ("depth_long_side", self.depth_long_side, self.depth_long_side >= 64, ">= 64"),
+            ("long_clip_frames", self.long_clip_frames, self.long_clip_frames >= self.min_frames, f">= {self.min_frames}"),
+            ("folder_fps", self.folder_fps, self.folder_fps > 0, "> 0"),
+            ("duplicate_fraction", self.duplicate_fraction, 0 <= self.duplicate_fraction < 1, "in [0, 1)"),
+        ])
 
 
 @dataclass
@@ -184,15 +200,6 @@ def select_indices(count: int, fps: float, cfg: FramesConfig) -> list[int]:
     return [int(i) for i in idx]
 
 
-def _validate(cfg: FramesConfig) -> None:
-    if cfg.fps is not None and cfg.fps <= 0:
-        raise CvdError(f"--fps must be positive, got {cfg.fps}")
-    if cfg.max_frames is not None and cfg.max_frames < cfg.min_frames:
-        raise CvdError(f"--max-frames must be at least {cfg.min_frames}, got {cfg.max_frames}")
-    if cfg.start is not None and cfg.end is not None and cfg.end <= cfg.start:
-        raise CvdError(f"--end ({cfg.end}) must be after --start ({cfg.start})")
-
-
 def input_fingerprint(path: Path) -> str:
     """Identity of the input for caching: path, size and modification time of its files."""
     path = Path(path).resolve()
@@ -202,7 +209,7 @@ def input_fingerprint(path: Path) -> str:
 
 def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) -> tuple[Frames, str]:
     """Run (or reuse) the frames stage; returns the frames and the stage key."""
-    _validate(cfg)
+    cfg.validate()
     input_path = Path(input_path)
     source = FrameSource(input_path, cfg.folder_fps)
     stage = StageDir(work, "frames")

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .cache import StageDir, fingerprint
+from .errors import check_settings
 from .result import read_json, write_json_atomic
 from .sfm import Reconstruction
 
@@ -25,6 +26,11 @@ class PairsConfig:
 
     max_gap: int | None = None
     min_overlap: float = 0.2
+
+    def validate(self) -> None:
+        """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
+        check_settings("pairs", [("max_gap", self.max_gap, self.max_gap is None or self.max_gap >= 1, "none or >= 1"),
+                                 ("min_overlap", self.min_overlap, 0 <= self.min_overlap <= 1, "in [0, 1]")])
 
 
 def hierarchical_pairs(n: int, max_gap: int | None = None) -> list[tuple[int, int]]:
@@ -46,6 +52,7 @@ def overlap_ratio(points_i: np.ndarray, points_j: np.ndarray) -> float:
 
 def run(rec: Reconstruction, work: Path, cfg: PairsConfig, upstream_key: str) -> tuple[list[tuple[int, int]], str]:
     """Run (or reuse) the pairs stage; returns the kept pairs (indices into rec.cameras.frames)."""
+    cfg.validate()
     stage = StageDir(work, "pairs")
     key = fingerprint("pairs", cfg, upstream_key)
     if stage.is_done(key):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from . import export, finetune, flow, frames, pairs, prior, sfm
 from .cache import STAGES, fingerprint
-from .device import select_device
+from .device import DEVICES, select_device
 from .errors import CvdError
 from .result import ResultFolder, read_image
 
@@ -45,6 +45,15 @@ class ProcessConfig:
     export: export.ExportConfig = field(default_factory=export.ExportConfig)
     device: str = "auto"
     threads: int = 0
+
+    def validate(self) -> None:
+        """Check every stage's settings, so that a bad one stops the run before any stage starts."""
+        for stage_config in (self.frames, self.sfm, self.pairs, self.flow, self.prior, self.finetune, self.export):
+            stage_config.validate()
+        if self.device not in DEVICES:
+            raise CvdError(f"unknown device {self.device!r}", hint=f"choose one of {', '.join(DEVICES)}")
+        if self.threads < 0:
+            raise CvdError(f"threads must be >= 0 (0: all cores), got {self.threads}")
 
 
 RUNTIME_FIELDS = ("device", "threads")  # where and how fast it runs, not what it computes
@@ -162,7 +171,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         raise CvdError(f"unknown stage {stop_after!r}", hint=f"choose one of {', '.join(STAGES)}")
     if not input_path.exists():
         raise CvdError(f"input not found: {input_path}", hint="pass a video file or a folder of images")
-    config.finetune.validate()  # the earlier stages check their own settings before they start
+    config.validate()
     result = ResultFolder(out)
     if result.is_complete() and not (overwrite or resume):
         raise CvdError(f"{out} already holds a complete result", hint="pass --overwrite to replace it or --resume to reuse it")

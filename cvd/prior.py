@@ -18,9 +18,9 @@ from tqdm import tqdm
 from . import frames as frames_stage
 from .device import select_device
 from .cache import StageDir, fingerprint
-from .errors import EXIT_RECONSTRUCTION, CvdError
+from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .geometry import rescale_intrinsics
-from .models import build_prior
+from .models import build_prior, prior_class
 from .models.base import DepthNet
 from .models.weights import DEFAULT_WEIGHTS, load_into, state_checksum
 from .result import Cameras, FrameCamera, ResultFolder, read_image, read_json
@@ -40,6 +40,14 @@ class PriorConfig:
     weights: Path | None = None
     batch_size: int = 2
     min_points: int = 10
+
+    def validate(self) -> None:
+        """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
+        prior_class(self.name)  # raises for an unknown name
+        if self.weights is not None and not Path(self.weights).is_file():
+            raise CvdError(f"prior weights not found: {self.weights}", hint="pass a .safetensors file from cvd train-prior")
+        check_settings("prior", [("batch_size", self.batch_size, self.batch_size >= 1, ">= 1"),
+                                 ("min_points", self.min_points, self.min_points >= 1, ">= 1")])
 
 
 def load_prior(weights: Path | None = None, device: torch.device | str = "cpu",
@@ -73,6 +81,7 @@ def run_predict(input_path: Path, out: Path, cfg: PriorConfig, frames_cfg: frame
     K comes from ``intrinsics`` (input pixels) or a horizontal field of view ``hfov``;
     poses are identity and marked unregistered.
     """
+    cfg.validate()
     out = Path(out)
     result = ResultFolder(out)
     if result.is_complete() and not overwrite:
@@ -154,6 +163,7 @@ def run(rec: Reconstruction, work: Path, cfg: PriorConfig, upstream_key: str, de
     The reconstruction keeps its units (median sparse-point depth 1); the
     network's output is multiplied by one clip-wide scale (see :func:`sfm_scale`).
     """
+    cfg.validate()
     model, meta = load_prior(cfg.weights, device, cfg.name)
     stage = StageDir(work, "prior")
     weights_sha = state_checksum(model.state_dict())

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .cache import StageDir, fingerprint
-from .errors import EXIT_RECONSTRUCTION, CvdError
+from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .frames import Frames
 from .geometry import rescale_intrinsics
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
@@ -114,6 +114,35 @@ class SfmConfig:
     tracks_per_view: int = DEFAULT_TRACKS_PER_VIEW
     seed: int = 0
 
+    def validate(self) -> None:
+        """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
+        if self.mapper not in MAPPERS:
+            raise CvdError(f"unknown mapper {self.mapper!r}", hint=f"choose one of {', '.join(MAPPERS)}")
+        if self.matching not in MATCHING:
+            raise CvdError(f"unknown matching {self.matching!r}", hint=f"choose one of {', '.join(MATCHING)}")
+        if self.camera_model not in CAMERA_MODELS:
+            raise CvdError(f"unsupported camera model {self.camera_model!r}", hint=f"choose one of {', '.join(CAMERA_MODELS)}")
+        if self.seed < -1:
+            raise CvdError(f"sfm.seed must be >= 0, or -1 for a new seed each run, got {self.seed}",
+                           hint="the default is 0 (the same map on every run)")
+        if self.tracks_per_view < 0:
+            raise CvdError(f"sfm.tracks_per_view must be >= 0 (0: keep all tracks), got {self.tracks_per_view}")
+        if self.mask_dir is not None and not Path(self.mask_dir).is_dir():
+            raise CvdError(f"mask folder not found: {self.mask_dir}", hint="pass a folder of masks named like the frames")
+        share = lambda v: 0 < v <= 1
+        check_settings("sfm", [
+            ("intrinsics", self.intrinsics, self.intrinsics is None or (len(self.intrinsics) == 4 and min(self.intrinsics) > 0),
+             "none or four positive numbers fx, fy, cx, cy"),
+            ("overlap", self.overlap, self.overlap >= 1, ">= 1"),
+            ("exhaustive_max_frames", self.exhaustive_max_frames, self.exhaustive_max_frames >= 0, ">= 0"),
+            ("max_features", self.max_features, self.max_features >= 64, ">= 64"),
+            ("min_registered", self.min_registered, share(self.min_registered), "in (0, 1]"),
+            ("fallback_below", self.fallback_below, share(self.fallback_below), "in (0, 1]"),
+            ("max_homography_inliers", self.max_homography_inliers, share(self.max_homography_inliers), "in (0, 1]"),
+            ("max_interpolated_run", self.max_interpolated_run, self.max_interpolated_run >= 0, ">= 0"),
+            ("max_pose_jump", self.max_pose_jump, self.max_pose_jump >= 0, ">= 0 (0: off)"),
+        ])
+
 
 @dataclass
 class Reconstruction:
@@ -137,22 +166,6 @@ class Reconstruction:
         cams = Cameras.from_json(read_json(root / "cameras.json", "SfM cameras"))
         z = np.load(root / "points.npz")
         return cls(root, cams, z["xyz"], z["obs_frame"], z["obs_point"], read_json(root / "stage.json", "stage")["summary"])
-
-
-def _validate(cfg: SfmConfig) -> None:
-    if cfg.mapper not in MAPPERS:
-        raise CvdError(f"unknown mapper {cfg.mapper!r}", hint=f"choose one of {', '.join(MAPPERS)}")
-    if cfg.matching not in MATCHING:
-        raise CvdError(f"unknown matching {cfg.matching!r}", hint=f"choose one of {', '.join(MATCHING)}")
-    if cfg.camera_model not in CAMERA_MODELS:
-        raise CvdError(f"unsupported camera model {cfg.camera_model!r}", hint=f"choose one of {', '.join(CAMERA_MODELS)}")
-    if cfg.seed < -1:
-        raise CvdError(f"sfm.seed must be >= 0, or -1 for a new seed each run, got {cfg.seed}",
-                       hint="the default is 0 (the same map on every run)")
-    if cfg.tracks_per_view < 0:
-        raise CvdError(f"sfm.tracks_per_view must be >= 0 (0: keep all tracks), got {cfg.tracks_per_view}")
-    if cfg.mask_dir is not None and not Path(cfg.mask_dir).is_dir():
-        raise CvdError(f"mask folder not found: {cfg.mask_dir}", hint="pass a folder of masks named like the frames")
 
 
 def _write_masks(frames: Frames, mask_dir: Path, out: Path) -> int:
@@ -440,7 +453,7 @@ def _fail(n_reg: int, n: int, root: Path) -> CvdError:
 
 def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: int = 0) -> tuple[Reconstruction, str]:
     """Run (or reuse) the SfM stage on the frames stage's output; threads: 0 = all cores."""
-    _validate(cfg)
+    cfg.validate()
     stage = StageDir(work, "sfm")
     key = fingerprint("sfm", cfg, upstream_key)
     if stage.is_done(key):

@@ -73,3 +73,28 @@ def test_docs_presets_lists_every_key():
         keys = [g.name for g in dataclasses.fields(value)] if dataclasses.is_dataclass(value) else [f.name]
         for key in keys:
             assert f"`{key}`" in text or f"`{f.name}.{key}`" in text or f"`{key}`, " in text, f"{f.name}.{key}"
+
+
+@pytest.mark.parametrize("setting, words", [
+    ("frames.depth_long_side=0", "frames.depth_long_side must be >= 64"),
+    ("sfm.overlap=0", "sfm.overlap must be >= 1"),
+    ("sfm.min_registered=1.5", "sfm.min_registered must be in"),
+    ("pairs.max_gap=0", "pairs.max_gap must be none or >= 1"),
+    ("flow.dis_preset='slow'", "unknown DIS preset"),
+    ("prior.name='resnet'", "unknown prior"),
+    ("prior.weights='missing.safetensors'", "prior weights not found"),
+    ("finetune.fuse_rounds=0", "fuse_rounds"),
+    ("export.vis_percentiles=[98, 2]", "export.vis_percentiles must be two percentiles"),
+    ("export.outlier_std=0", "export.outlier_std must be > 0"),
+    ("device='tpu'", "unknown device"),
+    ("threads=-1", "threads must be >= 0"),
+])
+def test_a_bad_setting_of_any_stage_stops_the_run_before_the_first_stage(setting, words, tmp_path):
+    """Settings are checked up front: a bad export setting must not cost the user a whole run."""
+    from cvd.pipeline import process
+
+    (tmp_path / "clip").mkdir()
+    config = apply_settings(ProcessConfig(), parse_override(setting), "--set")
+    with pytest.raises(CvdError, match=words):
+        process(tmp_path / "clip", tmp_path / "out", config, progress=False)
+    assert not (tmp_path / "out").exists()

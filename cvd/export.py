@@ -233,6 +233,7 @@ class GeometryExport:
 
 def export_geometry(result_dir: Path, req: GeometryExport, cfg: ExportConfig) -> list[Path]:
     """Point clouds or a mesh from a result folder's depth, frames and cameras; returns the written paths."""
+    cfg.validate()
     if req.format not in GEOMETRY_FORMATS:
         raise CvdError(f"unknown format {req.format!r}", hint=f"use one of {', '.join(GEOMETRY_FORMATS)}")
     if req.per_frame and req.format == "mesh":

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from . import export, finetune, flow, frames, pairs, prior, sfm
 from .cache import STAGES, fingerprint
-from .device import DEVICES, select_device
+from .device import check_device_name, select_device
 from .errors import CvdError
 from .result import ResultFolder, read_image
 
@@ -50,8 +50,7 @@ class ProcessConfig:
         """Check every stage's settings, so that a bad one stops the run before any stage starts."""
         for stage_config in (self.frames, self.sfm, self.pairs, self.flow, self.prior, self.finetune, self.export):
             stage_config.validate()
-        if self.device not in DEVICES:
-            raise CvdError(f"unknown device {self.device!r}", hint=f"choose one of {', '.join(DEVICES)}")
+        check_device_name(self.device)
         if self.threads < 0:
             raise CvdError(f"threads must be >= 0 (0: all cores), got {self.threads}")
 

@@ -22,7 +22,7 @@ from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .geometry import rescale_intrinsics
 from .models import build_prior, prior_class
 from .models.base import DepthNet
-from .models.weights import DEFAULT_WEIGHTS, load_into, state_checksum
+from .models.weights import DEFAULT_WEIGHTS, load_into, require_weights_file, state_checksum
 from .result import Cameras, FrameCamera, ResultFolder, read_image, read_json
 from .sfm import Reconstruction
 from .synth.camera import intrinsics_from_fov
@@ -44,8 +44,8 @@ class PriorConfig:
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
         prior_class(self.name)  # raises for an unknown name
-        if self.weights is not None and not Path(self.weights).is_file():
-            raise CvdError(f"prior weights not found: {self.weights}", hint="pass a .safetensors file from cvd train-prior")
+        if self.weights is not None:
+            require_weights_file(self.weights)
         check_settings("prior", [("batch_size", self.batch_size, self.batch_size >= 1, ">= 1"),
                                  ("min_points", self.min_points, self.min_points >= 1, ">= 1")])
 

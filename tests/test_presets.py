@@ -82,7 +82,7 @@ def test_docs_presets_lists_every_key():
     ("pairs.max_gap=0", "pairs.max_gap must be none or >= 1"),
     ("flow.dis_preset='slow'", "unknown DIS preset"),
     ("prior.name='resnet'", "unknown prior"),
-    ("prior.weights='missing.safetensors'", "prior weights not found"),
+    ("prior.weights='missing.safetensors'", "weights file not found"),
     ("finetune.fuse_rounds=0", "fuse_rounds"),
     ("export.vis_percentiles=[98, 2]", "export.vis_percentiles must be two percentiles"),
     ("export.outlier_std=0", "export.outlier_std must be > 0"),

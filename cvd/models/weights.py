@@ -41,12 +41,18 @@ def save_weights(model: torch.nn.Module, path: Path, metadata: dict, half: bool 
     os.replace(tmp, path)
 
 
-def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
-    """Read a weights file; returns (float32 state dict, metadata). Raises CvdError when
-    the file is missing, corrupt, fails its checksum or is not a plain tensor file."""
+def require_weights_file(path: Path) -> Path:
+    """``path`` as a Path; CvdError when no file is there."""
     path = Path(path)
     if not path.is_file():
         raise CvdError(f"weights file not found: {path}", hint="pass --weights with a checkpoint written by cvd train-prior")
+    return path
+
+
+def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """Read a weights file; returns (float32 state dict, metadata). Raises CvdError when
+    the file is missing, corrupt, fails its checksum or is not a plain tensor file."""
+    path = require_weights_file(path)
     meta: dict = {}
     if path.suffix == ".safetensors":
         try:

@@ -23,7 +23,6 @@ from cvd.flow import FlowStore
 from cvd.metrics import evaluate
 from cvd.models.weights import load_into
 from cvd.prior import PriorDepth, build_prior
-from cvd.result import ResultFolder
 from cvd.sfm import Reconstruction
 
 
@@ -55,6 +54,8 @@ def main() -> None:
     parser.add_argument("variants", nargs="+", type=variant, help="ROUNDS:MAX_GAP[:TOLERANCE]")
     args = parser.parse_args()
     run, gt = args.clip / "default", args.clip / "gt"
+    if not (run / "work" / "finetune" / "weights.safetensors").is_file() or not (run / "report.json").is_file():
+        parser.error(f"{run} is not a finished run with fine-tuned weights (work/finetune/weights.safetensors)")
     work, config = run / "work", json.loads((run / "report.json").read_text())["config"]
     prior = PriorDepth.load(work / "prior")
     rec = Reconstruction.load(work / "sfm")
@@ -63,8 +64,7 @@ def main() -> None:
     load_into(model, work / "finetune" / "weights.safetensors")
     depth = predict_at(model, clip, prior.scale, (rec.cameras.height, rec.cameras.width))
     print(line("unfused", run, gt, depth))
-    cams = ResultFolder(run).read_cameras()
-    K, poses = torch.from_numpy(cams.intrinsics()).float(), torch.from_numpy(cams.poses()).float()
+    K, poses = torch.from_numpy(rec.cameras.intrinsics()).float(), torch.from_numpy(rec.cameras.poses()).float()
     for rounds, gap, tol in args.variants:
         t0 = time.perf_counter()
         fused, views = fuse_views(depth, K, poses, gap, tol, rounds)

@@ -5,8 +5,10 @@
     python examples/bench_sfm_matching.py runs/sfm_bench/out/work/frames/sfm runs/sfm_bench/gt
     python examples/bench_sfm_matching.py IMAGES GT --matching window20 --tracks-per-view 0 300 600
     python examples/bench_sfm_matching.py IMAGES GT --matching window10 --camera-models SIMPLE_RADIAL SIMPLE_PINHOLE --distort -0.02
+    python examples/bench_sfm_matching.py IMAGES GT --matching window20 --max-features 4096 2048 1024
 
-The SfM images' features are extracted once (``--distort K`` first gives the images a lens
+The SfM images' features are extracted once per ``--max-features`` value (SIFT features per
+image, ``sfm.max_features``; 4096 by default) (``--distort K`` first gives the images a lens
 distortion with the radial coefficient K: COLMAP's SIMPLE_RADIAL at the true focal length,
 :func:`cvd.synth.camera.distort_radial`). For each matching (``exhaustive``; ``windowN``: each
 frame with the next N, as the sfm stage runs it; ``quadraticN``: COLMAP's quadratic overlap, only
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import sqlite3
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -63,14 +66,15 @@ def sequential_passes(matching: str) -> list[tuple[int, bool]] | None:
     return [(int(matching.removeprefix(kind)), quadratic) for quadratic in SEQUENTIAL[kind]]
 
 
-def extract(images: Path, db: Path, threads: int) -> list[str]:
-    """SIFT features of every image into a new database with one SIMPLE_RADIAL camera; the image names."""
+def extract(images: Path, db: Path, threads: int, max_features: int) -> list[str]:
+    """At most ``max_features`` SIFT features of every image into a new database with one
+    SIMPLE_RADIAL camera; the image names."""
     names = sorted(p.name for p in images.glob("*.jpg"))
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_RADIAL"
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads
-    extraction.sift.max_num_features = 4096
+    extraction.sift.max_num_features = max_features
     pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
     return names
@@ -112,6 +116,11 @@ def run(images: Path, features: Path, names: list[str], cams: Cameras, matching:
                    f"{budget or 'all':>4}  map {t4 - t3:5.1f} s  {_accuracy(recs, names, cams)}")
 
 
+def _mean_keypoints(db: Path) -> float:
+    with sqlite3.connect(db) as con:
+        return float(con.execute("SELECT AVG(rows) FROM keypoints").fetchone()[0])
+
+
 def _accuracy(recs: dict, names: list[str], gt_cams: Cameras) -> str:
     if not recs:
         return "mapping failed (no reconstruction)"
@@ -139,6 +148,8 @@ def main():
                     help="COLMAP camera models to map with, each from the same matches (default: SIMPLE_RADIAL)")
     ap.add_argument("--distort", type=float, default=0.0, metavar="K",
                     help="give the images this radial distortion coefficient first (default 0: as they are)")
+    ap.add_argument("--max-features", type=int, nargs="+", default=[4096], metavar="N",
+                    help="SIFT features per image to extract, one database each (the sfm stage's default is 4096)")
     ap.add_argument("--work", type=Path, default=Path("runs/sfm_matching"))
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -157,19 +168,26 @@ def main():
     unknown = [m for m in args.camera_models if m not in CAMERA_MODELS[1:]]
     if unknown:
         ap.error(f"unknown camera model {unknown[0]!r}: choose from {', '.join(CAMERA_MODELS[1:])}")
+    if min(args.max_features) < 1:
+        ap.error("--max-features must be >= 1")
     if min(args.tracks_per_view) < 0:
         ap.error("--tracks-per-view must be >= 0 (0: every track)")
     cams = ResultFolder(args.gt).read_cameras()
     shutil.rmtree(args.work, ignore_errors=True)
     args.work.mkdir(parents=True)
     images = distorted_copy(args.images, cams, args.distort, args.work / "images") if args.distort else args.images
-    t0 = time.perf_counter()
-    names = extract(images, args.work / "features.db", args.threads)
-    print(f"feature extraction {time.perf_counter() - t0:.1f} s", flush=True)
-    for matching in args.matching:
-        for line in run(images, args.work / "features.db", names, cams, matching, args.camera_models,
-                        args.tracks_per_view, args.work / matching, args.threads):
-            print(line, flush=True)
+    for max_features in args.max_features:
+        work = args.work / f"features{max_features}"
+        work.mkdir()
+        t0 = time.perf_counter()
+        names = extract(images, work / "features.db", args.threads, max_features)
+        keypoints = _mean_keypoints(work / "features.db")
+        print(f"max features {max_features}: extraction {time.perf_counter() - t0:.1f} s, "
+              f"{keypoints:.0f} keypoints per image", flush=True)
+        for matching in args.matching:
+            for line in run(images, work / "features.db", names, cams, matching, args.camera_models,
+                            args.tracks_per_view, work / matching, args.threads):
+                print(line, flush=True)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,36 @@ def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tor
     return torch.stack([x, y], dim=-1)
 
 
+def _per_batch(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """(B,) values shaped to broadcast against (B, ...) ``like``."""
+    return values.view((values.shape[0],) + (1,) * (like.dim() - 1))
+
+
+def _unproject_xyz(u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor, K: torch.Tensor):
+    """x, y, z planes (each broadcast to (B, ...)) of pixels (u, v) at ``depth`` with (B, 3, 3) K."""
+    x = (u - _per_batch(K[:, 0, 2], depth)) / _per_batch(K[:, 0, 0], depth) * depth
+    y = (v - _per_batch(K[:, 1, 2], depth)) / _per_batch(K[:, 1, 1], depth) * depth
+    return x, y, depth
+
+
+def _transform_xyz(T: torch.Tensor, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, rows=(0, 1, 2),
+                   translate: bool = True) -> list:
+    """The given rows (0: x, 1: y, 2: z) of (B, 4, 4) rigid transforms (their rotation alone unless
+    ``translate``) applied to point planes x, y, z (broadcasting to (B, ...)): plane arithmetic, on
+    CPUs several times faster than a matrix product over (B, N, 3) points."""
+    c = lambda k, j: _per_batch(T[:, k, j], z)
+    return [c(k, 0) * x + c(k, 1) * y + c(k, 2) * z + (c(k, 3) if translate else 0) for k in rows]
+
+
+def _project_xyz(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, K: torch.Tensor,
+                 eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, ..., 2) pixel coordinates of point planes x, y, z (each (B, ...)) with (B, 3, 3) K."""
+    zs = torch.where(z.abs() < eps, torch.full_like(z, eps), z)
+    u = _per_batch(K[:, 0, 0], z) * x / zs + _per_batch(K[:, 0, 2], z)
+    v = _per_batch(K[:, 1, 1], z) * y / zs + _per_batch(K[:, 1, 2], z)
+    return torch.stack([u, v], dim=-1), z
+
+
 def unproject_pixels(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Back-project pixel coordinates at given depths.
 
@@ -30,12 +60,7 @@ def unproject_pixels(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> 
     Returns:
         (B, ..., 3) points in the camera frame.
     """
-    shape = (K.shape[0],) + (1,) * (depth.dim() - 1)
-    fx, fy = K[:, 0, 0].view(shape), K[:, 1, 1].view(shape)
-    cx, cy = K[:, 0, 2].view(shape), K[:, 1, 2].view(shape)
-    x = (uv[..., 0] - cx) / fx * depth
-    y = (uv[..., 1] - cy) / fy * depth
-    return torch.stack([x, y, depth], dim=-1)
+    return torch.stack(_unproject_xyz(uv[..., 0], uv[..., 1], depth, K), dim=-1)
 
 
 def unproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -46,10 +71,7 @@ def unproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply (B, 4, 4) rigid transforms to (B, ..., 3) points."""
-    B = points.shape[0]
-    flat = points.reshape(B, -1, 3)
-    out = flat @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-    return out.reshape(points.shape)
+    return torch.stack(_transform_xyz(T, *points.unbind(-1)), dim=-1)
 
 
 def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
@@ -58,14 +80,7 @@ def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[t
     Returns:
         uv: (B, ..., 2) pixel coordinates; z: (B, ...) depth of each point.
     """
-    B = points.shape[0]
-    flat = points.reshape(B, -1, 3)
-    z = flat[..., 2]
-    zs = torch.where(z.abs() < eps, torch.full_like(z, eps), z)
-    u = K[:, 0, 0, None] * flat[..., 0] / zs + K[:, 0, 2, None]
-    v = K[:, 1, 1, None] * flat[..., 1] / zs + K[:, 1, 2, None]
-    uv = torch.stack([u, v], dim=-1)
-    return uv.reshape(*points.shape[:-1], 2), z.reshape(points.shape[:-1])
+    return _project_xyz(*points.unbind(-1), K, eps)
 
 
 def relative_pose(cam_from_world_src: torch.Tensor, cam_from_world_dst: torch.Tensor) -> torch.Tensor:
@@ -83,8 +98,15 @@ def reproject(
     Returns:
         uv: (B, H, W, 2) destination pixel coordinates; z: (B, H, W) depth there.
     """
-    points = transform_points(dst_from_src, unproject(depth_src, K_src))
-    return project(points, K_dst)
+    B, H, W = depth_src.shape
+    u = torch.arange(W, device=depth_src.device, dtype=depth_src.dtype).view(1, 1, W)
+    v = torch.arange(H, device=depth_src.device, dtype=depth_src.dtype).view(1, H, 1)
+    # each pixel's ray (its point at z = 1) turned into the destination's axes, (B, H, W) per axis;
+    # the point there is the translation plus the ray times the pixel's depth
+    ray = _transform_xyz(dst_from_src, *_unproject_xyz(u, v, torch.ones_like(depth_src[:, :1, :1]), K_src),
+                         translate=False)
+    x, y, z = (torch.addcmul(_per_batch(dst_from_src[:, k, 3], depth_src), r, depth_src) for k, r in enumerate(ray))
+    return _project_xyz(x, y, z, K_dst)
 
 
 def sample(image: torch.Tensor, uv: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
@@ -128,9 +150,7 @@ def rigid_flow(
     H, W = depth_src.shape[-2:]
     flow = uv - pixel_grid(H, W, depth_src.device, depth_src.dtype)
     Hd, Wd = depth_dst.shape[-2:]
-    valid_dst = (depth_dst > 0).to(depth_dst.dtype)
-    d_at = sample(depth_dst[:, None], uv)[:, 0]
-    v_at = sample(valid_dst[:, None], uv)[:, 0]
+    d_at, v_at = sample(torch.stack([depth_dst, (depth_dst > 0).to(depth_dst.dtype)], 1), uv).unbind(1)
     visible = (
         (depth_src > 0)
         & (z > 0)
@@ -157,10 +177,9 @@ def depth_seen_from_other_view(
     """
     uv, z = reproject(depth, K, K_other, other_from_cam)
     Ho, Wo = depth_other.shape[-2:]
-    d_at = sample(depth_other[:, None], uv)[:, 0]
-    v_at = sample((depth_other > 0).to(depth_other.dtype)[:, None], uv)[:, 0]
-    points = unproject_pixels(uv, d_at, K_other)
-    back = transform_points(torch.linalg.inv(other_from_cam), points)[..., 2]
+    d_at, v_at = sample(torch.stack([depth_other, (depth_other > 0).to(depth_other.dtype)], 1), uv).unbind(1)
+    back, = _transform_xyz(torch.linalg.inv(other_from_cam), *_unproject_xyz(uv[..., 0], uv[..., 1], d_at, K_other),
+                           rows=(2,))
     valid = (depth > 0) & (z > 0) & in_image(uv, Ho, Wo) & (v_at > 0.999) & (back > 0)
     return back, valid
 

@@ -121,6 +121,12 @@ def sample(image: torch.Tensor, uv: torch.Tensor, mode: str = "bilinear") -> tor
     return F.grid_sample(image, grid, mode=mode, padding_mode="zeros", align_corners=True)
 
 
+def _sample_depth_and_validity(depth: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, H', W') depth and its validity (depth > 0 as 0/1) bilinearly sampled at (B, h, w, 2)
+    pixel coordinates in one pass; each (B, h, w)."""
+    return sample(torch.stack([depth, (depth > 0).to(depth.dtype)], 1), uv).unbind(1)
+
+
 def in_image(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """(B, ...) mask of pixel coordinates inside an image of the given size."""
     x, y = uv[..., 0], uv[..., 1]
@@ -150,7 +156,7 @@ def rigid_flow(
     H, W = depth_src.shape[-2:]
     flow = uv - pixel_grid(H, W, depth_src.device, depth_src.dtype)
     Hd, Wd = depth_dst.shape[-2:]
-    d_at, v_at = sample(torch.stack([depth_dst, (depth_dst > 0).to(depth_dst.dtype)], 1), uv).unbind(1)
+    d_at, v_at = _sample_depth_and_validity(depth_dst, uv)
     visible = (
         (depth_src > 0)
         & (z > 0)
@@ -177,7 +183,7 @@ def depth_seen_from_other_view(
     """
     uv, z = reproject(depth, K, K_other, other_from_cam)
     Ho, Wo = depth_other.shape[-2:]
-    d_at, v_at = sample(torch.stack([depth_other, (depth_other > 0).to(depth_other.dtype)], 1), uv).unbind(1)
+    d_at, v_at = _sample_depth_and_validity(depth_other, uv)
     back, = _transform_xyz(torch.linalg.inv(other_from_cam), *_unproject_xyz(uv[..., 0], uv[..., 1], d_at, K_other),
                            rows=(2,))
     valid = (depth > 0) & (z > 0) & in_image(uv, Ho, Wo) & (v_at > 0.999) & (back > 0)

@@ -52,6 +52,22 @@ def test_sequential_matching_gives_accurate_poses(room_run, tmp_path):
     assert m["ate_percent"] < 1.0
 
 
+def test_the_incremental_mapper_gives_accurate_poses_and_the_same_map_twice(room_run, tmp_path):
+    gt, _ = room_run
+    cfg = ProcessConfig()
+    cfg.sfm.mapper, cfg.sfm.fallback_global = "incremental", False
+    runs = [process(gt.frames_dir, tmp_path / f"out{k}", cfg, stop_after="sfm", progress=False) for k in range(2)]
+    assert list(runs[0].report["stages"]["sfm"]["mappers_tried"]) == ["SIMPLE_RADIAL/incremental"]
+    assert runs[0].report["stages"]["sfm"]["registered"] == 24
+    m = pose_metrics(*_poses(gt, runs[0].out))
+    assert m["rotation_error_deg_median"] < 0.5
+    assert m["ate_percent"] < 1.0
+    first, second = (ResultFolder(r.out).read_cameras() for r in runs)
+    # the same map to the last bit (the incremental mapper runs on one thread: see cvd/sfm.py)
+    assert np.array_equal(np.stack(second.poses()), np.stack(first.poses()))
+    assert np.array_equal([f.K for f in second.frames], [f.K for f in first.frames])
+
+
 def test_a_rerun_gives_the_same_reconstruction(room_run, tmp_path):
     gt, result = room_run
     again = process(gt.frames_dir, tmp_path / "out", stop_after="sfm", progress=False)

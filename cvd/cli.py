@@ -374,7 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reuse the cached stages of an existing --out and continue an interrupted fine-tuning")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
                    help="where the networks run; auto = CUDA when present (default: preset, auto)")
-    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch, 0 = all (default: preset, 0)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads for torch and COLMAP (its incremental mapper always uses one), 0 = all "
+                        "(default: preset, 0)")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default=None,
                    help="number format of the fine-tuning passes; auto = bfloat16 where the CPU (AMX, AVX512-BF16) "
                         "or GPU computes it natively, else float32; depth is always written in float32 "

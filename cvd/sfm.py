@@ -289,8 +289,9 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
     out.mkdir(parents=True, exist_ok=True)
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
-        # one thread, so that a rerun gives the same map: with two, three runs on demo2.mp4 registered
-        # 2, 7 and 7 of its 16 frames, with one 2 in all of ten; room 701 maps in 113 s instead of 78 s
+        # one thread, so that a rerun gives the same map: with two threads, three runs on demo2.mp4
+        # registered 2, 7 and 7 of its 16 frames; with one, 2 in each of ten runs. It costs time: room
+        # 701 maps in 113 s instead of 78 s (docs/pipeline.md, "Repeatable maps")
         opts.num_threads = 1
         opts.random_seed = opts.mapper.random_seed = cfg.seed
         # global bundle adjustment less often (every 25 % growth instead of 10 %) and with fewer

@@ -33,12 +33,16 @@ def _poses(gt, out):
     return np.stack([f.cam_from_world for f in cams.frames]), np.stack([by_index[f.source_index] for f in cams.frames])
 
 
+def _assert_accurate_poses(gt, out):
+    m = pose_metrics(*_poses(gt, out))
+    assert m["rotation_error_deg_median"] < 0.5
+    assert m["ate_percent"] < 1.0
+
+
 def test_poses_are_accurate(room_run):
     gt, result = room_run
     assert result.report["stages"]["sfm"]["registered"] == 24
-    m = pose_metrics(*_poses(gt, result.out))
-    assert m["rotation_error_deg_median"] < 0.5
-    assert m["ate_percent"] < 1.0
+    _assert_accurate_poses(gt, result.out)
 
 
 def test_sequential_matching_gives_accurate_poses(room_run, tmp_path):
@@ -47,9 +51,7 @@ def test_sequential_matching_gives_accurate_poses(room_run, tmp_path):
     cfg.sfm.matching, cfg.sfm.overlap = "sequential", 5  # a window of 5 on the 24 frames
     result = process(gt.frames_dir, tmp_path / "out", cfg, stop_after="sfm", progress=False)
     assert result.report["stages"]["sfm"]["registered"] == 24
-    m = pose_metrics(*_poses(gt, result.out))
-    assert m["rotation_error_deg_median"] < 0.5
-    assert m["ate_percent"] < 1.0
+    _assert_accurate_poses(gt, result.out)
 
 
 def test_the_incremental_mapper_gives_accurate_poses_and_the_same_map_twice(room_run, tmp_path):
@@ -59,9 +61,7 @@ def test_the_incremental_mapper_gives_accurate_poses_and_the_same_map_twice(room
     runs = [process(gt.frames_dir, tmp_path / f"out{k}", cfg, stop_after="sfm", progress=False) for k in range(2)]
     assert list(runs[0].report["stages"]["sfm"]["mappers_tried"]) == ["SIMPLE_RADIAL/incremental"]
     assert runs[0].report["stages"]["sfm"]["registered"] == 24
-    m = pose_metrics(*_poses(gt, runs[0].out))
-    assert m["rotation_error_deg_median"] < 0.5
-    assert m["ate_percent"] < 1.0
+    _assert_accurate_poses(gt, runs[0].out)
     first, second = (ResultFolder(r.out).read_cameras() for r in runs)
     # the same map to the last bit (the incremental mapper runs on one thread: see cvd/sfm.py)
     assert np.array_equal(np.stack(second.poses()), np.stack(first.poses()))
@@ -261,7 +261,6 @@ def test_moving_objects_with_masks(tmp_path):
     cfg.sfm.mask_dir = gt.root / "masks"
     result = process(gt.frames_dir, tmp_path / "out", cfg, stop_after="flow", progress=False)
     assert result.report["config"]["sfm"]["mask_dir"] == gt.root / "masks"
-    m = pose_metrics(*_poses(gt, result.out))
-    assert m["rotation_error_deg_median"] < 0.5 and m["ate_percent"] < 1.0
+    _assert_accurate_poses(gt, result.out)
     flows = flow_metrics(result.out / "work" / "flow", result.out, gt.root, moving_masks=True)
     assert flows[1]["moving_removed"] > 0.95  # the user's masks also drop moving pixels from the flow

@@ -25,10 +25,12 @@ def clips(root: Path) -> list[Path]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--real", type=Path, default=REAL)
-    ap.add_argument("--out", type=Path, default=Path("runs/real"))
+    ap.add_argument("--real", type=Path, default=REAL, help="folder of real clips (default: ../shared/data/real)")
+    ap.add_argument("--out", type=Path, default=Path("runs/real"), help="one result folder per clip goes here")
     ap.add_argument("--stop-after", default=None, help="last stage (default: all)")
-    ap.add_argument("--timeout", type=float, default=900)
+    # the slowest clip alone takes about 455 s on 2 cores (dolphins.mp4, 2026-12-17); boat_pan.mp4
+    # ran past 900 s while another fine-tuning job shared the cores
+    ap.add_argument("--timeout", type=float, default=1800, help="seconds before a clip counts as hung (default 1800)")
     args = ap.parse_args()
     if not args.real.is_dir():
         print(f"no real clips at {args.real}")

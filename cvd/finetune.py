@@ -442,26 +442,28 @@ def fit_inverse_depth(prior: torch.Tensor, depth: torch.Tensor, mask: torch.Tens
 
 @torch.no_grad()
 def fuse_views(depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, max_gap: int,
-               tolerance: float, rounds: int = 1) -> tuple[torch.Tensor, float]:
+               tolerance: float, rounds: int = 1, chunk: int = 8) -> tuple[torch.Tensor, float]:
     """Each frame's (N, H, W) depth averaged with the depth of the frames 1, 2, 4 ... ``max_gap``
     before and after it, moved into its camera (:func:`cvd.geometry.depth_seen_from_other_view`;
     K: (N, 3, 3), cam_from_world: (N, 4, 4)), on the pixels where that agrees with its own within
     ``tolerance`` (relative), so occlusions and depth edges keep their own depth; ``rounds`` times,
     each round on the last one's result, so agreement also spreads beyond ``max_gap``. Also returns
-    the mean number of views behind a pixel in the last round (1: nothing fused)."""
+    the mean number of views behind a pixel in the last round (1: nothing fused). ``chunk`` frames
+    are moved at a time, which bounds the temporary memory (the result does not depend on it)."""
     N = len(depth)
     count = torch.ones_like(depth)
     for _ in range(rounds if max_gap > 0 else 0):
         total, count = depth.clone(), torch.ones_like(depth)
         for gap in (2**k for k in range(max_gap.bit_length())):  # powers of two up to max_gap
-            if gap >= N:
-                break
-            for a, b in ((slice(gap, N), slice(0, N - gap)), (slice(0, N - gap), slice(gap, N))):  # j = i -/+ gap
-                z, valid = depth_seen_from_other_view(depth[a], depth[b], K[a], K[b],
-                                                      relative_pose(cam_from_world[a], cam_from_world[b]))
-                agree = valid & ((z - depth[a]).abs() <= tolerance * depth[a])
-                total[a] += torch.where(agree, z, 0.0)
-                count[a] += agree.float()
+            for lo in range(0, N - gap, chunk):
+                hi = min(lo + chunk, N - gap)
+                for a, b in ((slice(lo + gap, hi + gap), slice(lo, hi)), (slice(lo, hi), slice(lo + gap, hi + gap))):
+                    # frames a take the depth of frames b = a -/+ gap
+                    z, valid = depth_seen_from_other_view(depth[a], depth[b], K[a], K[b],
+                                                          relative_pose(cam_from_world[a], cam_from_world[b]))
+                    agree = valid & ((z - depth[a]).abs() <= tolerance * depth[a])
+                    total[a] += torch.where(agree, z, 0.0)
+                    count[a] += agree.float()
         depth = total / count
     return depth, round(float(count.mean()), 3)
 

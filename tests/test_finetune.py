@@ -141,6 +141,8 @@ def test_view_fusion_averages_out_noise_and_keeps_what_disagrees(street_gt):
     assert error(fused) < 0.6 * error(noisy)
     again, _ = fuse_views(noisy, K, poses, 4, 0.1, rounds=3)  # later rounds average the averages further
     assert error(again) < 0.8 * error(fused)
+    for chunk in (1, 3, len(depth)):  # frames moved a few at a time, for memory: the same result
+        assert torch.equal(fuse_views(noisy, K, poses, 4, 0.1, rounds=3, chunk=chunk)[0], again)
     assert torch.equal(fuse_views(fused, K, poses, 4, 0.1)[0], fuse_views(noisy, K, poses, 4, 0.1, rounds=2)[0])
     wrong = depth.clone()
     wrong[5, 20:40, 60:100] *= 2

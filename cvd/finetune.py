@@ -51,8 +51,10 @@ TRAINABLE = ("all", "decoders")
 
 @dataclass
 class FinetuneConfig:
-    """epochs: passes over all kept pairs (0: warm start only); pairs_per_batch:
-    pairs per optimiser step (their frames share one forward pass); resolution:
+    """epochs: passes over the kept pairs (0: warm start only); pairs_per_batch:
+    pairs per optimiser step (their frames share one forward pass); epoch_min_gap: the epochs
+    train on the kept pairs at least this many frames apart (1: all, as in the paper; see
+    :func:`epoch_pair_ids`); the loss evaluations in the report use all of them; resolution:
     working size as a fraction of the depth resolution; train: "all" or
     "decoders" (encoder frozen); lambda_disparity: weight of the disparity loss;
     robust_px: scale of the robust penalty in pixels (0: plain losses, as in
@@ -90,6 +92,7 @@ class FinetuneConfig:
     epochs: int = 3
     lr: float = 1e-4
     pairs_per_batch: int = 4
+    epoch_min_gap: int = 2
     resolution: float = 0.5
     train: str = "all"
     lambda_disparity: float = 0.1
@@ -130,6 +133,8 @@ class FinetuneConfig:
             raise CvdError(f"finetune.refine_channels must be >= 0 (0: no edge refiner), got {self.refine_channels}")
         if self.epochs < 0 or self.warm_start_steps < 0 or self.pairs_per_batch < 1 or self.warm_start_batch < 1:
             raise CvdError("finetune.epochs and warm_start_steps must be >= 0, batch sizes >= 1")
+        if self.epoch_min_gap < 1:
+            raise CvdError(f"finetune.epoch_min_gap must be >= 1 (1: all pairs), got {self.epoch_min_gap}")
         if self.precision not in PRECISIONS:
             raise CvdError(f"finetune.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         weights = {"anchor_weight": self.anchor_weight, "smoothness_weight": self.smoothness_weight,
@@ -577,6 +582,18 @@ def _step(loss: torch.Tensor, opt, params, cfg: FinetuneConfig, where: str) -> N
     opt.step()
 
 
+def epoch_pair_ids(pairs: list[tuple[int, int]], min_gap: int) -> np.ndarray:
+    """Indices of the pairs ``(i, j)`` the epochs train on: those at least ``min_gap`` frames apart,
+    or, where no pair is that far apart, those at the largest gap there is.
+
+    Consecutive frames see a depth error as a small displacement, so their spatial loss says
+    little, and the view fusion makes neighbours agree anyway: without the gap-1 pairs (59 of 166
+    on 60 frames) the epochs took about 40 % less time, with AbsRel 4-12 % lower on the rendered room,
+    orbit and street clips 691-693 (docs/pipeline.md, session 23)."""
+    gaps = np.array([j - i for i, j in pairs])
+    return np.flatnonzero(gaps >= min(min_gap, int(gaps.max())))
+
+
 def _diverged(message: str) -> CvdError:
     return CvdError(f"fine-tuning diverged: {message}",
                     hint="the flow or poses of this clip are unreliable; try the default preset (robust losses), "
@@ -677,12 +694,13 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         phase, done = "epochs", 0
         _save_checkpoint(ckpt_path, key, model, opt, phase, done, history)
 
-    P = len(clip.pairs)
+    epoch_pairs = epoch_pair_ids(clip.pairs, cfg.epoch_min_gap)
+    P = len(epoch_pairs)
     steps_per_epoch = math.ceil(P / cfg.pairs_per_batch)
     bar = tqdm(total=cfg.epochs * steps_per_epoch, initial=done * steps_per_epoch, desc="fine-tune", unit="step",
                disable=not progress)
     while done < cfg.epochs:
-        order = rng.permutation(P)
+        order = epoch_pairs[rng.permutation(P)]
         t_phase = time.perf_counter()
         sums = {"spatial": 0.0, "disparity": 0.0, "anchor": 0.0, "smoothness": 0.0, "saturated": 0.0}
         for s in range(steps_per_epoch):
@@ -732,7 +750,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     np.save(stage.path / "depth.npy", depth)
     save_weights(model, stage.path / "weights.safetensors", {"architecture": type(model).__name__, "finetuned_on": str(rec.root)})
     ckpt_path.unlink(missing_ok=True)
-    summary = {"pairs": P, "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),
+    summary = {"pairs": len(clip.pairs), "epoch_pairs": P, "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),
                "initial": initial, "final": final, "history": history, "seconds": round(time.perf_counter() - t0, 2),
                "flow_residual_px": round(residual, 3), "fused_views": fused_views, "resumed": resumed is not None}
     stage.finish(key, summary)

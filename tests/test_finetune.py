@@ -8,10 +8,11 @@ import torch
 
 from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
-from cvd.finetune import (FinetuneConfig, LossSpikeGuard, far_field_bound, fit_inverse_depth, fuse_views, guided_fill,
-                          network_depth, pose_flow_residual, triangulated_targets, warm_start_lr)
+from cvd.finetune import (FinetuneConfig, LossSpikeGuard, epoch_pair_ids, far_field_bound, fit_inverse_depth, fuse_views,
+                          guided_fill, network_depth, pose_flow_residual, triangulated_targets, warm_start_lr)
 from cvd.geometry import depth_seen_from_other_view, relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
+from cvd.pairs import hierarchical_pairs
 from cvd.synth import SynthConfig, render_clip
 
 
@@ -53,6 +54,19 @@ def test_guided_fill_gives_untrusted_pixels_the_depth_of_their_colour():
 def test_fill_refiner_fusion_and_weight_settings_are_checked(bad):
     with pytest.raises(CvdError, match="fill_|refine_channels|fuse_|_weight"):
         FinetuneConfig(**bad).validate()
+
+
+def test_epochs_train_on_the_pairs_at_least_the_minimum_gap_apart():
+    pairs = hierarchical_pairs(20)  # gaps 1, 2, 4, 8, 16
+    gaps = np.array([j - i for i, j in pairs])
+    assert np.array_equal(epoch_pair_ids(pairs, 1), np.arange(len(pairs)))
+    two = epoch_pair_ids(pairs, 2)
+    assert np.array_equal(two, np.flatnonzero(gaps >= 2)) and len(two) == len(pairs) - 19
+    assert np.array_equal(epoch_pair_ids(pairs, 5), np.flatnonzero(gaps >= 8))
+    assert np.array_equal(epoch_pair_ids(pairs, 64), np.flatnonzero(gaps == 16))  # none that far: the longest
+    assert np.array_equal(epoch_pair_ids([(0, 1), (3, 4)], 2), [0, 1])
+    with pytest.raises(CvdError, match="epoch_min_gap"):
+        FinetuneConfig(epoch_min_gap=0).validate()
 
 
 def test_a_negative_camera_check_threshold_is_refused():

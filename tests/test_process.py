@@ -63,6 +63,7 @@ def test_finetuning_lowers_loss_and_improves_depth(clip_run, tmp_path):
     ft = result.report["stages"]["finetune"]
     assert ft["final"]["total"] < 0.8 * ft["initial"]["total"]
     assert [h["phase"] for h in ft["history"]] == ["prior", "warm_start", "epoch", "epoch", "final"]
+    assert 0 < ft["epoch_pairs"] < ft["pairs"]  # the epochs leave out the gap-1 pairs (finetune.epoch_min_gap)
     prior = evaluate(_prior_folder(result, tmp_path / "prior").root, gt.root)
     final = evaluate(result.out, gt.root)
     assert final["consistency"]["mean"] < 0.7 * prior["consistency"]["mean"]

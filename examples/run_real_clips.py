@@ -32,6 +32,8 @@ def main() -> int:
     # ran past 900 s while another fine-tuning job shared the cores
     ap.add_argument("--timeout", type=float, default=1800, help="seconds before a clip counts as hung (default 1800)")
     args = ap.parse_args()
+    if not args.timeout > 0:
+        ap.error(f"--timeout must be a positive number of seconds, got {args.timeout:g}")
     if not args.real.is_dir():
         print(f"no real clips at {args.real}")
         return 2

@@ -414,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--prior", default=None, choices=list(PRIORS), help="prior architecture (default: preset, pydnet)")
     g.add_argument("--weights", type=Path, default=None,
                    help="checkpoint of that prior (default: the weights shipped with cvd, pydnet only)")
-    g.add_argument("--epochs", type=int, default=None, help="geometric fine-tuning epochs over all pairs (default: preset)")
+    g.add_argument("--epochs", type=int, default=None, help="geometric fine-tuning epochs over the pairs at least finetune.epoch_min_gap frames apart (default: preset)")
     g.add_argument("--lr", type=float, default=None, help="fine-tuning learning rate (default: preset)")
     g.add_argument("--resolution", type=float, default=None,
                    help="fine-tuning resolution as a fraction of the depth resolution (default: preset)")

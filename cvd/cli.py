@@ -144,7 +144,8 @@ def summary_text(r: dict, out: Path) -> str:
                      f"registered {st['sfm']['registered']}, sparse points {st['sfm']['points']}")
     if "finetune" in st:
         ft = st["finetune"]
-        lines.append(f"  pairs       {ft['pairs']} used, {ft['pairs_dropped']} dropped (too little valid flow)")
+        lines.append(f"  pairs       {ft['pairs']} used ({ft['epoch_pairs']} of them in the epochs), "
+                     f"{ft['pairs_dropped']} dropped (too little valid flow)")
         warm = [h for h in ft["history"] if h["phase"] == "warm_start"]
         if warm and warm[0]["triangulated_fraction"] < LOW_TRIANGULATED:
             lines.append(f"  warning     only {100 * warm[0]['triangulated_fraction']:.0f} % of the pixels could be triangulated "

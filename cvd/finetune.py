@@ -93,12 +93,12 @@ class FinetuneConfig:
     lr: float = 1e-4
     pairs_per_batch: int = 4
     epoch_min_gap: int = 2
-    resolution: float = 0.5
+    resolution: float = 0.34
     train: str = "all"
     lambda_disparity: float = 0.1
     robust_px: float = 2.0
     min_valid_fraction: float = 0.1
-    warm_start_steps: int = 1000
+    warm_start_steps: int = 1500
     warm_start_batch: int = 2
     warm_start_lr: float = 3e-3
     min_parallax_deg: float = 0.3

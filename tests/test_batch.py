@@ -10,8 +10,10 @@ from cvd.cli import main
 from cvd.errors import CvdError
 from cvd.synth import SynthConfig, render_clip
 
-# small enough for CI: ~10 frames at 256x144, a short warm start and one epoch
-QUICK = ["finetune.warm_start_steps=20", "finetune.epochs=1", "frames.depth_long_side=256", "sfm.max_features=1024"]
+# small enough for CI: ~10 frames at 256x144, a short warm start and one epoch at half of that
+# (default's 0.34 would leave the network an input of 64x64)
+QUICK = ["finetune.warm_start_steps=20", "finetune.epochs=1", "finetune.resolution=0.5", "frames.depth_long_side=256",
+         "sfm.max_features=1024"]
 
 
 def _touch(path, data=b"x"):

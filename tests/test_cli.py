@@ -64,7 +64,7 @@ def test_bad_inputs_give_exit_2_without_traceback(tmp_path):
                        words="fx,fy,cx,cy")
 
 
-def test_summary_warns_when_little_can_be_triangulated():
+def test_summary_counts_pairs_and_warns_when_little_can_be_triangulated():
     from pathlib import Path
 
     from cvd.cli import summary_text
@@ -74,9 +74,10 @@ def test_summary_warns_when_little_can_be_triangulated():
               "peak_rss_mb": {"frames": 1.0},
               "stages": {"frames": {"frames": 9, "depth_size": [64, 36]},
                          "sfm": {"registered": 9, "points": 100},
-                         "finetune": {"pairs": 3, "pairs_dropped": 0, "initial": losses, "final": losses,
+                         "finetune": {"pairs": 3, "epoch_pairs": 2, "pairs_dropped": 1, "initial": losses, "final": losses,
                                       "history": [{"phase": "warm_start", "triangulated_fraction": 0.14}]}}}
     assert "only 14 % of the pixels" in summary_text(report, Path("out"))
+    assert "3 used (2 of them in the epochs), 1 dropped" in summary_text(report, Path("out"))
     report["stages"]["finetune"]["history"][0]["triangulated_fraction"] = 0.9
     assert "warning" not in summary_text(report, Path("out"))
     assert "warm-start loss climbed" not in summary_text(report, Path("out"))

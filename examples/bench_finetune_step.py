@@ -1,6 +1,6 @@
 """One fine-tuning step: its working set (model, gradients, optimiser state, activations) and its time.
 
-    python examples/bench_finetune_step.py                     # default preset (half resolution)
+    python examples/bench_finetune_step.py                     # default preset (0.34 of the depth resolution)
     python examples/bench_finetune_step.py --resolution 1.0 --precision fp32 --refine-channels 0   # paper preset
     python examples/bench_finetune_step.py --pairs 1           # about a warm-start step of 2 frames
 
@@ -32,7 +32,7 @@ def peak_mb() -> float:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--resolution", type=float, default=0.5)
+    ap.add_argument("--resolution", type=float, default=0.34)
     ap.add_argument("--pairs", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=20, help="timed steps (default: 20)")

@@ -70,7 +70,9 @@ class FinetuneConfig:
     of the flow) behind the far-field bound on untrusted pixels (0: off), which keeps them at least as
     far as their flow allows (the least-squares inverse depth plus far_sigmas standard deviations),
     up to far_max_ratio x the frame's median triangulated depth (see
-    :func:`far_field_bound`); fill_lambda / fill_sigma_color: smoothness and colour scale (0-255) of
+    :func:`far_field_bound`); fit_max_std: untrusted pixels whose least-squares inverse depth over
+    all their pairs (:func:`far_field_inverse_depth`) has a standard deviation below this share of
+    it take that depth as a trusted target (0: off); fill_lambda / fill_sigma_color: smoothness and colour scale (0-255) of
     the image-guided fill of untrusted pixels from trusted ones (:func:`guided_fill`; 0: the fitted
     prior alone); prior_weight: warm-start weight of untrusted pixels;
     fuse_max_gap / fuse_tolerance / fuse_rounds: the written depth of each frame is averaged with
@@ -108,6 +110,7 @@ class FinetuneConfig:
     far_sigma_px: float = 0.2
     far_sigmas: float = 2.0
     far_max_ratio: float = 20.0
+    fit_max_std: float = 0.2
     fill_lambda: float = 32.0
     fill_sigma_color: float = 8.0
     prior_weight: float = 0.1
@@ -158,6 +161,9 @@ class FinetuneConfig:
             raise CvdError(f"finetune.far_sigma_px and far_sigmas must be >= 0 and finetune.far_max_ratio above "
                            f"{FAR_MIN_RATIO:g}, got {self.far_sigma_px}, {self.far_sigmas} and {self.far_max_ratio}",
                            hint="the defaults are far_sigma_px = 0.2, far_sigmas = 2 and far_max_ratio = 20")
+        if self.fit_max_std < 0:
+            raise CvdError(f"finetune.fit_max_std must be >= 0 (0: off), got {self.fit_max_std}",
+                           hint="it is a share of each pixel's least-squares inverse depth, e.g. 0.2")
 
 
 @dataclass
@@ -294,8 +300,10 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig, fit: tuple | No
     trusted depth). With the bound on, pixels where the prior scaled by its median ratio is
     beyond ``FAR_MIN_RATIO`` times that median are also no nearer than the scaled prior: a
     positive shift in the disparity fit would put them all nearer than 1 / shift (on the
-    rendered street 603 the sky at 350 m came out at 0.2x its depth). ``fit``: the clip's
-    :func:`flow_depth_fit` when the caller has it already.
+    rendered street 603 the sky at 350 m came out at 0.2x its depth). Where ``fit_max_std`` is
+    set, untrusted pixels whose least-squares depth over all their pairs (of every gap) is sure
+    to within that share take it instead, and count as trusted (distant content that no single
+    pair triangulates). ``fit``: the clip's :func:`flow_depth_fit` when the caller has it already.
     """
     N = len(clip.images)
     H, W = clip.prior.shape[-2:]
@@ -324,6 +332,11 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig, fit: tuple | No
         ok = clip.masks[row] & (at(trusted_b) > 0.5) & (d_b > 0) & (z > 0)
         moved[a].append(torch.where(ok, z, nan))
     far = far_field_bound(clip, cfg, fit)
+    fitted = None
+    if cfg.fit_max_std > 0:
+        inverse_depth, std, n = far_field_inverse_depth(clip, cfg, fit)
+        sure = (n >= FAR_MIN_PAIRS) & (inverse_depth > 0) & (std < cfg.fit_max_std * inverse_depth)
+        fitted = torch.where(sure, 1.0 / inverse_depth.clamp_min(1e-12), nan)
     target = clip.prior.clone()
     trusted = torch.zeros_like(target, dtype=torch.bool)
     for k in range(N):
@@ -338,6 +351,9 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig, fit: tuple | No
                 scaled = clip.prior[k] * (med[ok] / clip.prior[k][ok]).median()
                 fill = torch.where(scaled >= FAR_MIN_RATIO * typical, torch.maximum(fill, scaled), fill)
             fill = torch.maximum(fill, torch.where(bound >= FAR_MIN_RATIO * typical, bound, 0.0))
+        if fitted is not None:
+            sure = ~ok & torch.isfinite(fitted[k])
+            med, ok = torch.where(sure, fitted[k], med), ok | sure
         target[k] = torch.where(ok, med, fill)
         trusted[k] = ok
     return target, trusted

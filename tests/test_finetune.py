@@ -236,9 +236,25 @@ def test_far_field_target_keeps_the_prior_as_far_as_its_scale_says(street_gt):
         assert (affine[sky[k]] < 0.9 * ratio * prior[k][sky[k]]).float().mean() > 0.9  # the cap the rule lifts
 
 
-@pytest.mark.parametrize("bad", [{"far_sigma_px": -0.1}, {"far_sigmas": -1.0}, {"far_max_ratio": 1.5}])
+def test_confident_flow_fit_becomes_the_target_where_triangulation_gives_none(street_gt):
+    """With exact flow, the pixels that no single pair triangulates (too little parallax) but
+    whose least-squares fit over all pairs is sure to within fit_max_std take the fit as their
+    trusted target: the true depth, where the constant prior's fill is far off."""
+    clip, depth = street_gt
+    view = SimpleNamespace(**{**vars(clip), "images": torch.zeros(len(depth), 3, *depth.shape[-2:])})
+    target, trusted = triangulated_targets(view, FinetuneConfig())
+    sure_target, sure_trusted = triangulated_targets(view, FinetuneConfig(fit_max_std=0.2))
+    assert torch.equal(sure_target[trusted], target[trusted]) and sure_trusted[trusted].all()
+    added = sure_trusted & ~trusted
+    assert added.float().mean() > 0.003  # mostly 30-100 m
+    error = lambda d: ((d[added] - depth[added]).abs() / depth[added]).median()
+    assert error(sure_target) < 0.01 < 0.1 < error(target)
+
+
+@pytest.mark.parametrize("bad", [{"far_sigma_px": -0.1}, {"far_sigmas": -1.0}, {"far_max_ratio": 1.5},
+                                 {"fit_max_std": -0.1}])
 def test_far_field_settings_are_checked(bad):
-    with pytest.raises(CvdError, match="far_"):
+    with pytest.raises(CvdError, match="far_|fit_"):
         FinetuneConfig(**bad).validate()
 
 

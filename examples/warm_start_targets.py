@@ -6,7 +6,8 @@
 Reads a `cvd bench` clip folder (its `default/work` stages and `gt/depth`), builds the
 warm-start target (`cvd.finetune.triangulated_targets`) with the default fine-tuning config
 plus the given overrides (e.g. `far_sigma_px=0` turns the far-field bound off), aligns it to the
-ground truth by the median ratio on trusted pixels, and prints AbsRel and signed error per band.
+ground truth by the median ratio on trusted pixels, and prints the target's AbsRel and delta1,
+and its AbsRel and signed error per band.
 ``--far-field D`` also prints, for the pixels at least D metres away, what the flow says of them
 (:func:`cvd.finetune.far_field_inverse_depth`): the least-squares inverse depth and its
 standard deviation over the true inverse depth (medians), grouped by the longest pair gap of
@@ -57,8 +58,9 @@ def main() -> None:
                    for p in sorted(glob.glob(str(args.clip / "gt" / "depth" / "*.npy")))])
     valid = (gt > 0) & np.isfinite(gt)
     scale = float(np.median(gt[valid & trusted] / target[valid & trusted]))
-    print(f"trusted {trusted.mean():.3f}; target AbsRel / signed {_errors(target, gt, valid, scale)}; "
-          f"prior {_errors(clip.prior.numpy(), gt, valid, scale)}")
+    ratio = target[valid] * scale / gt[valid]
+    print(f"trusted {trusted.mean():.3f}; target AbsRel / signed {_errors(target, gt, valid, scale)}, "
+          f"delta1 {np.mean(np.maximum(ratio, 1 / ratio) < 1.25):.3f}; prior {_errors(clip.prior.numpy(), gt, valid, scale)}")
     edges = np.percentile(gt[valid], [0, 25, 50, 75, 90, 100])
     for lo, hi in zip(edges[:-1], edges[1:]):
         band = valid & (gt >= lo) & (gt <= hi)

@@ -242,7 +242,7 @@ def test_confident_flow_fit_becomes_the_target_where_triangulation_gives_none(st
     trusted target: the true depth, where the constant prior's fill is far off."""
     clip, depth = street_gt
     view = SimpleNamespace(**{**vars(clip), "images": torch.zeros(len(depth), 3, *depth.shape[-2:])})
-    target, trusted = triangulated_targets(view, FinetuneConfig())
+    target, trusted = triangulated_targets(view, FinetuneConfig(fit_max_std=0))
     sure_target, sure_trusted = triangulated_targets(view, FinetuneConfig(fit_max_std=0.2))
     assert torch.equal(sure_target[trusted], target[trusted]) and sure_trusted[trusted].all()
     added = sure_trusted & ~trusted

@@ -72,9 +72,9 @@ class FinetuneConfig:
     up to far_max_ratio x the frame's median triangulated depth (see
     :func:`far_field_bound`); fit_max_std: untrusted pixels whose least-squares inverse depth over
     all their pairs (:func:`far_field_inverse_depth`) has a standard deviation below this share of
-    it take that depth as a trusted target (0: off); fill_lambda / fill_sigma_color: smoothness and colour scale (0-255) of
-    the image-guided fill of untrusted pixels from trusted ones (:func:`guided_fill`; 0: the fitted
-    prior alone); prior_weight: warm-start weight of untrusted pixels;
+    it take that depth as a trusted target (0: off); fill_lambda / fill_sigma_color: smoothness
+    and colour scale (0-255) of the image-guided fill of untrusted pixels from trusted ones
+    (:func:`guided_fill`; 0: the fitted prior alone); prior_weight: warm-start weight of untrusted pixels;
     fuse_max_gap / fuse_tolerance / fuse_rounds: the written depth of each frame is averaged with
     its neighbours' at gaps 1, 2, 4 ... up to fuse_max_gap frames, moved into it with the camera
     poses, where they agree with it within fuse_tolerance (relative; :func:`fuse_views`; 0: off),

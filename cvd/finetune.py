@@ -331,6 +331,8 @@ def triangulated_targets(clip: ClipTensors, cfg: FinetuneConfig, fit: tuple | No
         z = transform_points(a_from_b, unproject_pixels(target[None], d_b[None], clip.K[b][None]))[0, ..., 2]
         ok = clip.masks[row] & (at(trusted_b) > 0.5) & (d_b > 0) & (z > 0)
         moved[a].append(torch.where(ok, z, nan))
+    if fit is None and (cfg.far_sigma_px > 0 or cfg.fit_max_std > 0):
+        fit = flow_depth_fit(clip)  # the far-field bound and the confident fit share it
     far = far_field_bound(clip, cfg, fit)
     fitted = None
     if cfg.fit_max_std > 0:

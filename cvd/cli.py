@@ -52,6 +52,13 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _scene_weights(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated weights such as 0.4,0.3,0.3, got {text!r}")
+
+
 def _cmd_train_prior(args) -> int:
     from .train_prior import TrainPriorConfig, format_validation, train_prior
 
@@ -62,7 +69,8 @@ def _cmd_train_prior(args) -> int:
                            frame_gap=args.frame_gap, keep_prior=args.keep_prior,
                            pose_warmup=args.pose_warmup, abs_rel_weight=args.abs_rel_weight, ema=args.ema,
                            data_workers=args.data_workers, device=args.device, init=args.weights,
-                           command="cvd " + " ".join(sys.argv[1:]))
+                           command="cvd " + " ".join(sys.argv[1:]),
+                           **({"scene_weights": args.scene_weights} if args.scene_weights else {}))
     final = train_prior(cfg, resume=args.resume, progress=not args.quiet)
     print(f"weights: {cfg.out / 'weights.safetensors'}  {format_validation(final)}")
     return 0
@@ -315,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--data synthetic|rgbd: add W x the AbsRel of each image's median-aligned depth to the "
                         "log-depth loss; unlike the log loss it charges an over-estimate linearly, as the "
                         "benchmark does (default: 0)")
+    p.add_argument("--scene-weights", type=_scene_weights, default=None, metavar="ROOM,ORBIT,STREET",
+                   help="--data synthetic: relative weights of the rendered scene kinds in the training stream, "
+                        "e.g. 0.2,0.2,0.6 for more streets (default: 0.4,0.3,0.3)")
     p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
                    help="keep an exponential moving average of the depth network's weights with this decay per "
                         "step (0.998: about the last 500 steps); validation, best.safetensors and "

@@ -220,7 +220,7 @@ class _Matched:
     registered: np.ndarray
 
 
-def _gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+def gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """Ground truth resized to a prediction grid that covers the same field of view."""
     H, W = depth.shape
     if (W, H) == (width, height):
@@ -249,7 +249,7 @@ def _match(pred: ResultFolder, gt: ResultFolder, depth: np.ndarray | None = None
         p = given[pf.name] if given else pred.read_depth(pf.name)
         if p.shape != (pc.height, pc.width):
             raise CvdError(f"depth {pf.name} has shape {p.shape}, cameras.json says {pc.height}x{pc.width}")
-        g, K = _gt_on_grid(gt.read_depth(gf.name), gf.K, pc.width, pc.height)
+        g, K = gt_on_grid(gt.read_depth(gf.name), gf.K, pc.width, pc.height)
         pd.append(p)
         gd.append(g)
         Ks.append(K)
@@ -302,6 +302,32 @@ def format_table(metrics: dict, by_depth: bool = False) -> str:
     return "\n".join(lines)
 
 
+def flows_with_truth(flow_dir, pred_dir, gt_dir):
+    """For every stored pair and direction (a, b): the gap, frame a's ground-truth frame, the flow
+    and its validity mask, the flow that ground-truth depth and poses give and where that is
+    visible in b (:func:`cvd.geometry.rigid_flow`), and that of points at infinity (the rotation's
+    part alone), on the flow's grid."""
+    from .flow import FlowStore
+
+    store = FlowStore(Path(flow_dir))
+    pc = ResultFolder(pred_dir).read_cameras()
+    gt = ResultFolder(gt_dir)
+    by_index = {f.source_index: f for f in gt.read_cameras().frames}
+    W, H = pc.width, pc.height
+    t = lambda x: torch.from_numpy(np.asarray(x, np.float64))[None]
+    for i, j in store.pairs:
+        pf = store.load(i, j)
+        for a, b, flow, mask in ((i, j, pf.flow_ij, pf.mask_ij), (j, i, pf.flow_ji, pf.mask_ji)):
+            ga, gb = by_index[pc.frames[a].source_index], by_index[pc.frames[b].source_index]
+            da, Ka = gt_on_grid(gt.read_depth(ga.name), ga.K, W, H)
+            db, Kb = gt_on_grid(gt.read_depth(gb.name), gb.K, W, H)
+            T = geometry.relative_pose(t(ga.cam_from_world), t(gb.cam_from_world))
+            gflow, _, vis = geometry.rigid_flow(t(da), t(db), t(Ka), t(Kb), T)
+            at_infinity = geometry.rigid_flow(t(np.full_like(da, 1e9)), t(db), t(Ka), t(Kb), T)[0]
+            yield {"gap": j - i, "gt_frame": ga, "depth": da, "flow": flow, "mask": mask, "true_flow": gflow[0].numpy(),
+                   "visible": vis[0].numpy(), "flow_at_infinity": at_infinity[0].numpy()}
+
+
 def flow_metrics(flow_dir, pred_dir, gt_dir, moving_masks: bool = False) -> dict:
     """Flow accuracy against the flow implied by ground-truth depth and poses.
 
@@ -310,36 +336,21 @@ def flow_metrics(flow_dir, pred_dir, gt_dir, moving_masks: bool = False) -> dict
     With ``moving_masks``, also the fraction of moving-object pixels (from the
     ground truth's ``masks/``) that the validity mask removes. Grouped by gap.
     """
-    from .flow import FlowStore
-
-    store = FlowStore(Path(flow_dir))
-    pc = ResultFolder(pred_dir).read_cameras()
     gt = ResultFolder(gt_dir)
-    by_index = {f.source_index: f for f in gt.read_cameras().frames}
-    W, H = pc.width, pc.height
     stats: dict[int, dict] = {}
-    for i, j in store.pairs:
-        pf = store.load(i, j)
-        for a, b, flow, mask in ((i, j, pf.flow_ij, pf.mask_ij), (j, i, pf.flow_ji, pf.mask_ji)):
-            ga, gb = by_index[pc.frames[a].source_index], by_index[pc.frames[b].source_index]
-            da, Ka = _gt_on_grid(gt.read_depth(ga.name), ga.K, W, H)
-            db, Kb = _gt_on_grid(gt.read_depth(gb.name), gb.K, W, H)
-            t = lambda x: torch.from_numpy(np.asarray(x, np.float64))[None]
-            gflow, _, vis = geometry.rigid_flow(t(da), t(db), t(Ka), t(Kb),
-                                                geometry.relative_pose(t(ga.cam_from_world), t(gb.cam_from_world)))
-            gflow, vis = gflow[0].numpy(), vis[0].numpy()
-            s = stats.setdefault(j - i, {"epe": [], "visible": 0, "kept_visible": 0,
-                                                             "moving": 0, "moving_removed": 0})
-            if moving_masks:
-                m = cv2.imread(str(gt.root / "masks" / f"{ga.name}.png"), cv2.IMREAD_GRAYSCALE)
-                moving = cv2.resize(m, (W, H), interpolation=cv2.INTER_NEAREST) < 128
-                s["moving"] += int(moving.sum())
-                s["moving_removed"] += int((moving & ~mask).sum())
-                vis = vis & ~moving
-            keep = mask & vis
-            s["epe"].append(np.linalg.norm(flow - gflow, axis=-1)[keep])
-            s["visible"] += int(vis.sum())
-            s["kept_visible"] += int(keep.sum())
+    for pair in flows_with_truth(flow_dir, pred_dir, gt_dir):
+        flow, mask, gflow, vis = pair["flow"], pair["mask"], pair["true_flow"], pair["visible"]
+        s = stats.setdefault(pair["gap"], {"epe": [], "visible": 0, "kept_visible": 0, "moving": 0, "moving_removed": 0})
+        if moving_masks:
+            m = cv2.imread(str(gt.root / "masks" / f"{pair['gt_frame'].name}.png"), cv2.IMREAD_GRAYSCALE)
+            moving = cv2.resize(m, vis.shape[::-1], interpolation=cv2.INTER_NEAREST) < 128
+            s["moving"] += int(moving.sum())
+            s["moving_removed"] += int((moving & ~mask).sum())
+            vis = vis & ~moving
+        keep = mask & vis
+        s["epe"].append(np.linalg.norm(flow - gflow, axis=-1)[keep])
+        s["visible"] += int(vis.sum())
+        s["kept_visible"] += int(keep.sum())
     out = {}
     for gap, s in sorted(stats.items()):
         e = np.concatenate(s["epe"]) if s["epe"] else np.zeros(0)

@@ -84,6 +84,7 @@ class TrainPriorConfig:
     keep_prior: float = 0.0
     pose_warmup: int = 100
     abs_rel_weight: float = 0.0
+    scene_weights: tuple[float, float, float] = SCENE_WEIGHTS
     ema: float = 0.0
     data_workers: int = 1
     device: str = "auto"
@@ -106,6 +107,9 @@ class TrainPriorConfig:
             raise CvdError(f"--ema takes a decay in [0, 1), got {self.ema}", hint="e.g. --ema 0.998 (about the last 500 steps)")
         if self.abs_rel_weight < 0 or (self.abs_rel_weight > 0 and self.data not in ("synthetic", "rgbd")):
             raise CvdError("--abs-rel-weight takes a weight >= 0 and needs depth labels (--data synthetic or rgbd)")
+        if len(self.scene_weights) != len(SCENES) or min(self.scene_weights) < 0 or sum(self.scene_weights) <= 0:
+            raise CvdError(f"--scene-weights takes {len(SCENES)} weights >= 0 ({', '.join(SCENES)}) that are not all 0, "
+                           f"got {','.join(map(str, self.scene_weights))}", hint="e.g. --scene-weights 0.4,0.3,0.3")
         if self.data != "synthetic" and self.data_dir is None:
             raise CvdError(f"--data {self.data} needs a folder", hint=f"cvd train-prior --data {self.data} DIR ...")
 
@@ -323,8 +327,9 @@ class SyntheticViews:
     """An endless, seedable stream of rendered (image, depth) training views."""
 
     def __init__(self, seed: int, width: int, height: int, views_per_scene: int,
-                 seed_base: int = TRAIN_SEED_BASE, pool: int = 4):
+                 seed_base: int = TRAIN_SEED_BASE, pool: int = 4, scene_weights=SCENE_WEIGHTS):
         self.rng = np.random.default_rng(seed)
+        self.scene_weights = np.asarray(scene_weights, float) / sum(scene_weights)
         self.width, self.height = width, height
         self.views_per_scene = views_per_scene
         self.seed_base = seed_base
@@ -340,7 +345,7 @@ class SyntheticViews:
 
     def _new_scene(self) -> list:
         rng = self.rng
-        kind = str(rng.choice(SCENES, p=SCENE_WEIGHTS))
+        kind = str(rng.choice(SCENES, p=self.scene_weights))
         seed = self.seed_base + int(rng.integers(0, 10**8))
         moving = int(rng.choice([0, 0, 1, 2]))
         return [Renderer(build_scene(kind, seed, moving_objects=moving, texture_size=256), threads=1),
@@ -623,7 +628,7 @@ def _validation_set(cfg: TrainPriorConfig) -> tuple[torch.Tensor, ...]:
 
 def _training_stream(cfg: TrainPriorConfig):
     if cfg.data == "synthetic":
-        return SyntheticViews(cfg.seed, cfg.width, cfg.height, cfg.views_per_scene)
+        return SyntheticViews(cfg.seed, cfg.width, cfg.height, cfg.views_per_scene, scene_weights=cfg.scene_weights)
     return _data_source(cfg, "train", cfg.seed)
 
 
@@ -658,6 +663,7 @@ def _weights_metadata(cfg: TrainPriorConfig, model: DepthNet, step: int, validat
             "steps": step, "batch_size": cfg.batch_size, "size": f"{cfg.width}x{cfg.height}", "seed": cfg.seed,
             "ema": cfg.ema,
             **({"abs_rel_weight": cfg.abs_rel_weight} if cfg.data in ("synthetic", "rgbd") else {}),
+            **({"scene_weights": list(cfg.scene_weights)} if cfg.data == "synthetic" else {}),
             **({"poses_from": cfg.poses_from, "frame_gap": cfg.frame_gap, "keep_prior": cfg.keep_prior,
                 "pose_warmup": cfg.pose_warmup} if cfg.data == "video" else {}),
             "validation": validation, "history": history, "date": time.strftime("%Y-%m-%d")}

@@ -7,7 +7,8 @@ Reads a `cvd bench` clip folder (its `default/work` stages and `gt/depth`), buil
 warm-start target (`cvd.finetune.triangulated_targets`) with the default fine-tuning config
 plus the given overrides (e.g. `far_sigma_px=0` turns the far-field bound off), aligns it to the
 ground truth by the median ratio on trusted pixels, and prints the target's AbsRel and delta1,
-and its AbsRel and signed error per band.
+and its AbsRel and signed error per band, with the share of all pixels that lie in the band
+outside 1.25x on trusted and on untrusted pixels (where delta1's misses come from).
 ``--far-field D`` also prints, for the pixels at least D metres away, what the flow says of them
 (:func:`cvd.finetune.far_field_inverse_depth`): the least-squares inverse depth and its
 standard deviation over the true inverse depth (medians), grouped by the longest pair gap of
@@ -59,13 +60,16 @@ def main() -> None:
     valid = (gt > 0) & np.isfinite(gt)
     scale = float(np.median(gt[valid & trusted] / target[valid & trusted]))
     ratio = target[valid] * scale / gt[valid]
+    miss = np.zeros_like(valid)
+    miss[valid] = np.maximum(ratio, 1 / ratio) >= 1.25
     print(f"trusted {trusted.mean():.3f}; target AbsRel / signed {_errors(target, gt, valid, scale)}, "
           f"delta1 {np.mean(np.maximum(ratio, 1 / ratio) < 1.25):.3f}; prior {_errors(clip.prior.numpy(), gt, valid, scale)}")
     edges = np.percentile(gt[valid], [0, 25, 50, 75, 90, 100])
     for lo, hi in zip(edges[:-1], edges[1:]):
         band = valid & (gt >= lo) & (gt <= hi)
         print(f"gt {lo:7.2f}-{hi:7.2f} m: trusted {trusted[band].mean():.2f}  trusted {_errors(target, gt, band & trusted, scale)}"
-              f"  untrusted {_errors(target, gt, band & ~trusted, scale)}")
+              f"  untrusted {_errors(target, gt, band & ~trusted, scale)}"
+              f"  misses trusted {np.mean(band & trusted & miss):.3f} untrusted {np.mean(band & ~trusted & miss):.3f}")
     if args.far_field is not None:
         _far_field(clip, cfg, gt, valid & (gt >= args.far_field), scale)
 

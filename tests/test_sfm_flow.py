@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cvd.errors import CvdError
-from cvd.metrics import flow_metrics, pose_metrics
+from cvd.metrics import flow_metrics, flows_with_truth, pose_metrics
 from cvd.pipeline import ProcessConfig, process
 from cvd.result import ResultFolder
 from cvd.sfm import distortion_shift_px, fill_unregistered, plausible_distortion, pose_outliers
@@ -134,6 +134,10 @@ def test_flow_is_accurate_and_masks_keep_most_visible_pixels(room_run):
     assert m[1]["keep_rate"] >= 0.6
     assert max(m) >= 8  # the hierarchy reaches long gaps
     assert result.report["stages"]["pairs"]["per_frame"] < 3.5
+    pair = next(p for p in flows_with_truth(result.out / "work" / "flow", result.out, gt.root) if p["gap"] >= 4)
+    parallax = np.linalg.norm(pair["true_flow"] - pair["flow_at_infinity"], axis=-1)
+    near, far = pair["depth"] < np.percentile(pair["depth"], 20), pair["depth"] > np.percentile(pair["depth"], 80)
+    assert np.median(parallax[near]) > 1.5 * np.median(parallax[far]) > 0  # parallax falls with depth
 
 
 def test_stages_are_cached_and_rerun_on_change(room_run, tmp_path):

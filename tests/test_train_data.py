@@ -101,6 +101,19 @@ def test_train_prior_stereo_runs_resumes_and_writes_weights(tmp_path):
     assert (tmp_path / "run" / "weights.safetensors").is_file()
 
 
+def test_scene_weights_choose_the_rendered_scene_kinds():
+    streets = SyntheticViews(seed=5, width=128, height=64, views_per_scene=1, pool=2, scene_weights=(0, 0, 1))
+    kinds = set()
+    for _ in range(4):
+        image, depth = streets.view()
+        assert image.shape == (64, 128, 3) and (depth > 0).any()
+        kinds |= {renderer.scene.kind for renderer, _ in streets._pool}
+    assert kinds == {"street"}
+    for weights in ((1.0, 0.0), (0.5, -0.1, 0.6), (0.0, 0.0, 0.0)):
+        with pytest.raises(CvdError, match="scene-weights"):
+            TrainPriorConfig(scene_weights=weights).validate()
+
+
 def test_prefetch_hands_out_the_in_process_batches_and_states():
     streams = [SyntheticViews(seed=5, width=128, height=64, views_per_scene=2, pool=1) for _ in range(2)]
     ahead, here = Prefetch(streams[0], 2), InProcess(streams[1], 2)

@@ -385,12 +385,21 @@ class SyntheticViews:
         return x.contiguous(), d.contiguous()
 
 
-def _produce(stream, n: int, out: "multiprocessing.Queue") -> None:
-    """Child process of :class:`Prefetch`: batches as numpy arrays, each with the stream state after it."""
+def _produce(stream, n: int, out: "multiprocessing.Queue", parent: int) -> None:
+    """Child process of :class:`Prefetch`: batches as numpy arrays, each with the stream state after it.
+    Returns once the ``parent`` process is gone (killed without closing it)."""
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     while True:
-        out.put((tuple(t.numpy() for t in stream.batch(n)), stream.state()))
+        item = (tuple(t.numpy() for t in stream.batch(n)), stream.state())
+        while True:
+            try:
+                out.put(item, timeout=2)
+                break
+            except queue.Full:
+                if os.getppid() != parent:
+                    out.cancel_join_thread()  # nobody reads the pipe: exit without flushing it
+                    return
 
 
 class Prefetch:
@@ -402,7 +411,7 @@ class Prefetch:
         self.state = stream.state()
         ctx = multiprocessing.get_context("spawn")  # no fork of a process holding torch's thread pool
         self._queue = ctx.Queue(ahead)
-        self._proc = ctx.Process(target=_produce, args=(stream, n, self._queue), daemon=True)
+        self._proc = ctx.Process(target=_produce, args=(stream, n, self._queue, os.getpid()), daemon=True)
         self._proc.start()
 
     def batch(self) -> tuple[torch.Tensor, ...]:

@@ -1,6 +1,10 @@
 """cvd train-prior's data modes: stereo losses, and one real training step of each mode."""
 
 import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,6 +128,28 @@ def test_prefetch_hands_out_the_in_process_batches_and_states():
             assert ahead.state == here.state
     finally:
         ahead.close()
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def test_prefetch_worker_ends_when_its_parent_is_killed():
+    script = ("import time\nfrom cvd.train_prior import Prefetch, SyntheticViews\n"
+              "p = Prefetch(SyntheticViews(seed=5, width=128, height=64, views_per_scene=2, pool=1), 1, ahead=1)\n"
+              "p.batch()\nprint(p._proc.pid, flush=True)\ntime.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())
+    assert _running(worker)
+    parent.kill()  # no chance to close the worker
+    parent.wait()
+    deadline = time.monotonic() + 60
+    while _running(worker) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not _running(worker)
 
 
 class _Oracle(torch.nn.Module):

@@ -220,7 +220,7 @@ class _Matched:
     registered: np.ndarray
 
 
-def gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+def _gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """Ground truth resized to a prediction grid that covers the same field of view."""
     H, W = depth.shape
     if (W, H) == (width, height):
@@ -229,7 +229,9 @@ def gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tup
             geometry.rescale_intrinsics(K, (W, H), (width, height)))
 
 
-def _match(pred: ResultFolder, gt: ResultFolder, depth: np.ndarray | None = None) -> _Matched:
+def match_frames(pred: ResultFolder, gt: ResultFolder, depth: np.ndarray | None = None) -> _Matched:
+    """The prediction's frames next to the ground-truth frames of the same ``source_index``: depths
+    on the prediction's grid (``depth`` in place of the result's own, when given), intrinsics and poses."""
     pc, gc = pred.read_cameras(), gt.read_cameras()
     if depth is not None and depth.shape != (len(pc.frames), pc.height, pc.width):
         raise CvdError(f"depth has shape {depth.shape}, cameras.json says {len(pc.frames)}x{pc.height}x{pc.width}")
@@ -249,7 +251,7 @@ def _match(pred: ResultFolder, gt: ResultFolder, depth: np.ndarray | None = None
         p = given[pf.name] if given else pred.read_depth(pf.name)
         if p.shape != (pc.height, pc.width):
             raise CvdError(f"depth {pf.name} has shape {p.shape}, cameras.json says {pc.height}x{pc.width}")
-        g, K = gt_on_grid(gt.read_depth(gf.name), gf.K, pc.width, pc.height)
+        g, K = _gt_on_grid(gt.read_depth(gf.name), gf.K, pc.width, pc.height)
         pd.append(p)
         gd.append(g)
         Ks.append(K)
@@ -262,7 +264,7 @@ def evaluate(pred_dir, gt_dir, depth: np.ndarray | None = None, gaps=CONSISTENCY
     order of the result's cameras, is scored in place of the result's own depth maps; ``gaps``:
     the frame gaps of the consistency error."""
     pred, gt = ResultFolder(pred_dir).require(), ResultFolder(gt_dir).require()
-    m = _match(pred, gt, depth)
+    m = match_frames(pred, gt, depth)
     errors = depth_metrics(m.pred_depth, m.gt_depth)
     scaled = [p * errors["scale"] for p in m.pred_depth]
     consistency = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses, gaps)
@@ -302,11 +304,11 @@ def format_table(metrics: dict, by_depth: bool = False) -> str:
     return "\n".join(lines)
 
 
-def flows_with_truth(flow_dir, pred_dir, gt_dir):
-    """For every stored pair and direction (a, b): the gap, frame a's ground-truth frame, the flow
-    and its validity mask, the flow that ground-truth depth and poses give and where that is
-    visible in b (:func:`cvd.geometry.rigid_flow`), and that of points at infinity (the rotation's
-    part alone), on the flow's grid."""
+def flows_with_truth(flow_dir, pred_dir, gt_dir, at_infinity: bool = False):
+    """For every stored pair and direction (a, b): the gap, frame a's ground-truth frame and depth,
+    the flow and its validity mask, the flow that ground-truth depth and poses give and where that
+    is visible in b (:func:`cvd.geometry.rigid_flow`), on the flow's grid; with ``at_infinity``
+    also the flow of points at infinity (the rotation's part alone)."""
     from .flow import FlowStore
 
     store = FlowStore(Path(flow_dir))
@@ -319,13 +321,16 @@ def flows_with_truth(flow_dir, pred_dir, gt_dir):
         pf = store.load(i, j)
         for a, b, flow, mask in ((i, j, pf.flow_ij, pf.mask_ij), (j, i, pf.flow_ji, pf.mask_ji)):
             ga, gb = by_index[pc.frames[a].source_index], by_index[pc.frames[b].source_index]
-            da, Ka = gt_on_grid(gt.read_depth(ga.name), ga.K, W, H)
-            db, Kb = gt_on_grid(gt.read_depth(gb.name), gb.K, W, H)
+            da, Ka = _gt_on_grid(gt.read_depth(ga.name), ga.K, W, H)
+            db, Kb = _gt_on_grid(gt.read_depth(gb.name), gb.K, W, H)
             T = geometry.relative_pose(t(ga.cam_from_world), t(gb.cam_from_world))
             gflow, _, vis = geometry.rigid_flow(t(da), t(db), t(Ka), t(Kb), T)
-            at_infinity = geometry.rigid_flow(t(np.full_like(da, 1e9)), t(db), t(Ka), t(Kb), T)[0]
-            yield {"gap": j - i, "gt_frame": ga, "depth": da, "flow": flow, "mask": mask, "true_flow": gflow[0].numpy(),
-                   "visible": vis[0].numpy(), "flow_at_infinity": at_infinity[0].numpy()}
+            pair = {"gap": j - i, "gt_frame": ga, "depth": da, "flow": flow, "mask": mask,
+                    "true_flow": gflow[0].numpy(), "visible": vis[0].numpy()}
+            if at_infinity:
+                far = geometry.rigid_flow(t(np.full_like(da, 1e9)), t(db), t(Ka), t(Kb), T)[0]
+                pair["flow_at_infinity"] = far[0].numpy()
+            yield pair
 
 
 def flow_metrics(flow_dir, pred_dir, gt_dir, moving_masks: bool = False) -> dict:

@@ -46,7 +46,7 @@ def main() -> None:
         pred, gt = ResultFolder(args.result).require(), ResultFolder(args.gt).require()
     except CvdError as e:
         ap.error(str(e))
-    m = metrics._match(pred, gt)
+    m = metrics.match_frames(pred, gt)
     scale = metrics.median_scale(m.pred_depth, m.gt_depth)
     D = torch.from_numpy(np.stack(m.pred_depth).astype(np.float64)) * scale
     G = torch.from_numpy(np.stack(m.gt_depth).astype(np.float64))

@@ -63,7 +63,7 @@ def main() -> None:
     miss = np.zeros_like(valid)
     miss[valid] = np.maximum(ratio, 1 / ratio) >= 1.25
     print(f"trusted {trusted.mean():.3f}; target AbsRel / signed {_errors(target, gt, valid, scale)}, "
-          f"delta1 {np.mean(np.maximum(ratio, 1 / ratio) < 1.25):.3f}; prior {_errors(clip.prior.numpy(), gt, valid, scale)}")
+          f"delta1 {1 - miss[valid].mean():.3f}; prior {_errors(clip.prior.numpy(), gt, valid, scale)}")
     edges = np.percentile(gt[valid], [0, 25, 50, 75, 90, 100])
     for lo, hi in zip(edges[:-1], edges[1:]):
         band = valid & (gt >= lo) & (gt <= hi)

@@ -19,7 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvd.metrics import flows_with_truth, gt_on_grid, median_scale
+from cvd.errors import CvdError
+from cvd.metrics import flows_with_truth, match_frames, median_scale
 from cvd.result import ResultFolder
 
 BANDS = (0, 8, 16, 32, 64, 128, 256, np.inf)
@@ -28,18 +29,11 @@ NEAR_CONTENT_PX = (0, 5, 15, 40, np.inf)
 MIN_PARALLAX_PX = 0.3  # flow pixels: below it the direction of the parallax is not defined well
 
 
-def _depths(pred: ResultFolder, gt: ResultFolder) -> tuple[np.ndarray, np.ndarray]:
-    cams, gcams = pred.read_cameras(), gt.read_cameras()
-    by_index = {f.source_index: f for f in gcams.frames}
-    pairs = [(f, by_index[f.source_index]) for f in cams.frames if f.source_index in by_index]
-    p = np.stack([pred.read_depth(f.name) for f, _ in pairs])
-    g = np.stack([gt_on_grid(gt.read_depth(gf.name), gf.K, cams.width, cams.height)[0] for _, gf in pairs])
-    return p, g
-
-
-def _misses(p: np.ndarray, g: np.ndarray) -> None:
+def _misses(pred: ResultFolder, gt: ResultFolder) -> None:
+    m = match_frames(pred, gt)
+    p, g = np.stack(m.pred_depth), np.stack(m.gt_depth)
     valid = np.isfinite(p) & np.isfinite(g) & (p > 0) & (g > 0)
-    ratio = np.where(valid, p * median_scale(list(p), list(g)) / np.where(valid, g, 1), 1.0)
+    ratio = np.where(valid, p * median_scale(m.pred_depth, m.gt_depth) / np.where(valid, g, 1), 1.0)
     near, far = valid & (ratio < 1 / 1.25), valid & (ratio > 1.25)
     print(f"delta1 {1 - np.mean(near | far) / np.mean(valid):.4f}; outside 1.25x {np.mean(near | far):.4f} of the pixels")
     print("ground truth      pixels  too near  too far")
@@ -58,7 +52,7 @@ def _misses(p: np.ndarray, g: np.ndarray) -> None:
 
 def _far_flow(clip: Path, method: str, far_m: float) -> None:
     rows: dict[tuple, list] = {}
-    for pair in flows_with_truth(clip / method / "work" / "flow", clip / method, clip / "gt"):
+    for pair in flows_with_truth(clip / method / "work" / "flow", clip / method, clip / "gt", at_infinity=True):
         parallax = pair["true_flow"] - pair["flow_at_infinity"]
         size = np.linalg.norm(parallax, axis=-1)
         along = ((pair["flow"] - pair["true_flow"]) * parallax).sum(-1) / np.maximum(size, 1e-9) ** 2
@@ -86,10 +80,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.far_flow is not None and args.far_flow <= 0:
         parser.error("--far-flow must be a positive depth in metres")
-    pred, gt = ResultFolder(args.clip / args.method).require(), ResultFolder(args.clip / "gt").require()
-    _misses(*_depths(pred, gt))
-    if args.far_flow is not None:
-        _far_flow(args.clip, args.method, args.far_flow)
+    try:
+        pred, gt = ResultFolder(args.clip / args.method).require(), ResultFolder(args.clip / "gt").require()
+        _misses(pred, gt)
+        if args.far_flow is not None:
+            _far_flow(args.clip, args.method, args.far_flow)
+    except CvdError as e:
+        parser.error(f"{e.message} ({e.hint})" if e.hint else e.message)
 
 
 if __name__ == "__main__":

@@ -134,7 +134,7 @@ def test_flow_is_accurate_and_masks_keep_most_visible_pixels(room_run):
     assert m[1]["keep_rate"] >= 0.6
     assert max(m) >= 8  # the hierarchy reaches long gaps
     assert result.report["stages"]["pairs"]["per_frame"] < 3.5
-    pair = next(p for p in flows_with_truth(result.out / "work" / "flow", result.out, gt.root) if p["gap"] >= 4)
+    pair = next(p for p in flows_with_truth(result.out / "work" / "flow", result.out, gt.root, at_infinity=True) if p["gap"] >= 4)
     parallax = np.linalg.norm(pair["true_flow"] - pair["flow_at_infinity"], axis=-1)
     near, far = pair["depth"] < np.percentile(pair["depth"], 20), pair["depth"] > np.percentile(pair["depth"], 80)
     assert np.median(parallax[near]) > 1.5 * np.median(parallax[far]) > 0  # parallax falls with depth

@@ -39,6 +39,20 @@ def _assert_accurate_poses(gt, out):
     assert m["ate_percent"] < 1.0
 
 
+def _assert_same_map(run_a, run_b):
+    """The same frames registered with the same poses and intrinsics, not the same bits.
+
+    Threads change the last digits (matching and verification keep all of them, and so does the
+    global bundle adjustment): CI saw a focal length 0.0066 px (2e-5) off, and incremental-mapper
+    poses 9e-6 apart.
+    A different map, as before seeding, moved poses by 0.077.
+    """
+    first, second = (ResultFolder(r.out).read_cameras() for r in (run_a, run_b))
+    assert [(f.name, f.registered) for f in second.frames] == [(f.name, f.registered) for f in first.frames]
+    assert np.abs(np.stack(second.poses()) - np.stack(first.poses())).max() < 1e-3
+    assert np.allclose([f.K for f in second.frames], [f.K for f in first.frames], rtol=2e-4)
+
+
 def test_poses_are_accurate(room_run):
     gt, result = room_run
     assert result.report["stages"]["sfm"]["registered"] == 24
@@ -62,21 +76,13 @@ def test_the_incremental_mapper_gives_accurate_poses_and_the_same_map_twice(room
     assert list(runs[0].report["stages"]["sfm"]["mappers_tried"]) == ["SIMPLE_RADIAL/incremental"]
     assert runs[0].report["stages"]["sfm"]["registered"] == 24
     _assert_accurate_poses(gt, runs[0].out)
-    first, second = (ResultFolder(r.out).read_cameras() for r in runs)
-    # the same map to the last bit (the incremental mapper runs on one thread: see cvd/sfm.py)
-    assert np.array_equal(np.stack(second.poses()), np.stack(first.poses()))
-    assert np.array_equal([f.K for f in second.frames], [f.K for f in first.frames])
+    _assert_same_map(*runs)
 
 
 def test_a_rerun_gives_the_same_reconstruction(room_run, tmp_path):
     gt, result = room_run
     again = process(gt.frames_dir, tmp_path / "out", stop_after="sfm", progress=False)
-    first, second = (ResultFolder(r.out).read_cameras() for r in (result, again))
-    assert [f.name for f in second.frames] == [f.name for f in first.frames]
-    # The same map, not the same bits: the multi-threaded bundle adjustment can move the focal
-    # length by a few 1e-5 (0.0066 px seen in CI). A different map, as before seeding, moved poses by 0.077.
-    assert np.abs(np.stack(second.poses()) - np.stack(first.poses())).max() < 1e-3
-    assert np.allclose([f.K for f in second.frames], [f.K for f in first.frames], rtol=2e-4)
+    _assert_same_map(result, again)
 
 
 def test_distortion_shift_is_the_corner_displacement():

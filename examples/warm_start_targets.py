@@ -23,8 +23,10 @@ import cv2
 import numpy as np
 import torch
 
+from cvd.errors import CvdError
 from cvd.finetune import ClipTensors, FinetuneConfig, far_field_inverse_depth, triangulated_targets
 from cvd.flow import FlowStore
+from cvd.pipeline import ProcessConfig, apply_settings, parse_override
 from cvd.prior import PriorDepth
 from cvd.sfm import Reconstruction
 
@@ -47,10 +49,17 @@ def main() -> None:
         parser.error("--far-field must be a positive depth in metres")
     torch.set_num_threads(1)
     work = args.clip / "default" / "work"
-    cfg = FinetuneConfig()
-    for text in args.overrides:
-        key, value = text.split("=", 1)
-        setattr(cfg, key, type(getattr(cfg, key))(value))
+    missing = [stage for stage in ("sfm", "flow", "prior") if not (work / stage).is_dir()]
+    if missing or not (args.clip / "gt" / "depth").is_dir():
+        parser.error(f"{args.clip} lacks default/work/{{sfm,flow,prior}} or gt/depth: give a clip folder of a cvd bench run")
+    config = ProcessConfig()
+    try:
+        for text in args.overrides:
+            apply_settings(config, parse_override(f"finetune.{text}"), "override")
+        config.finetune.validate()
+    except CvdError as e:
+        parser.error(f"{e.message} ({e.hint})" if e.hint else e.message)
+    cfg = config.finetune
     clip = ClipTensors(Reconstruction.load(work / "sfm"), FlowStore(work / "flow"), PriorDepth.load(work / "prior"),
                        cfg, "cpu")
     target, trusted = (t.numpy() for t in triangulated_targets(clip, cfg))

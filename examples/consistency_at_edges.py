@@ -3,10 +3,11 @@
     python examples/consistency_at_edges.py runs/s11b_accept/orbit_642_60f/default runs/s11b_accept/orbit_642_60f/gt
 
 Scores the result like ``cvd eval`` (one depth scale per sequence, ground-truth poses and
-visibility), then splits each gap's pixels by whether they lie within ``--band`` pixels of a
-depth edge of the ground truth in the source frame (a log-depth Sobel gradient above
-``--edge``), and prints the share of pixels and of the error there, and the mean error on
-each side, with AbsRel near and away from the edges.
+visibility), then splits each gap's pixels three ways: within ``--band`` pixels of a depth
+edge of the ground truth (a log-depth Sobel gradient above ``--edge``) in the source frame;
+not there, but within the band of an edge in the other frame at the pixel's true position
+there (where a soft edge of the other frame's depth is sampled); neither. It prints the share
+of pixels and of the error in each, their mean error, and AbsRel near and away from the edges.
 """
 
 from __future__ import annotations
@@ -55,11 +56,16 @@ def main() -> None:
     for gap in metrics.CONSISTENCY_GAPS:
         i = torch.arange(0, len(D) - gap)
         j = i + gap
-        err, ok = metrics.pair_consistency(D[i], D[j], G[i], G[j], K[i], K[j], geometry.relative_pose(P[i], P[j]))
-        e = near[i]
-        print(f"gap {gap:2d}: error {err[ok].mean():.4f}; near edges {float((ok & e).sum() / ok.sum()):.0%} of the "
-              f"pixels with {float(err[ok & e].sum() / err[ok].sum()):.0%} of the error (mean {err[ok & e].mean():.4f}, "
-              f"elsewhere {err[ok & ~e].mean():.4f})")
+        j_from_i = geometry.relative_pose(P[i], P[j])
+        err, ok = metrics.pair_consistency(D[i], D[j], G[i], G[j], K[i], K[j], j_from_i)
+        uv, _ = geometry.reproject(G[i], K[i], K[j], j_from_i)  # the true position in frame j
+        near_j = geometry.sample(near[j][:, None].double(), uv, mode="nearest")[:, 0] > 0.5
+        groups = {"source edges": near[i], "other frame's edges only": near_j & ~near[i],
+                  "neither": ~near_j & ~near[i]}
+        shares = [f"{name} {float((ok & g).sum() / ok.sum()):.0%} of the pixels, "
+                  f"{float(err[ok & g].sum() / err[ok].sum()):.0%} of the error (mean {err[ok & g].mean():.4f})"
+                  for name, g in groups.items()]
+        print(f"gap {gap:2d}: error {err[ok].mean():.4f}; " + "; ".join(shares))
     valid = G > 0
     abs_rel = (D - G).abs() / G.clamp_min(1e-12)
     print(f"AbsRel near edges {abs_rel[valid & near].mean():.4f}, elsewhere {abs_rel[valid & ~near].mean():.4f}")

@@ -52,6 +52,9 @@ def main() -> None:
     missing = [stage for stage in ("sfm", "flow", "prior") if not (work / stage).is_dir()]
     if missing or not (args.clip / "gt" / "depth").is_dir():
         parser.error(f"{args.clip} lacks default/work/{{sfm,flow,prior}} or gt/depth: give a clip folder of a cvd bench run")
+    malformed = [text for text in args.overrides if "=" not in text or "." in text.partition("=")[0]]
+    if malformed:
+        parser.error(f"override {malformed[0]!r} is not KEY=VALUE with KEY a finetune setting, e.g. fit_max_std=0.3")
     config = ProcessConfig()
     try:
         for text in args.overrides:

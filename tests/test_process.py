@@ -14,7 +14,9 @@ from cvd.pipeline import ProcessConfig, apply_settings, load_preset, preset_name
 from cvd.result import Cameras, ResultFolder, read_json, write_json_atomic
 from cvd.synth import SynthConfig, render_clip
 
-FAST = {"finetune": {"warm_start_steps": 60, "epochs": 2, "resolution": 0.5}, "threads": 2}
+# 120 warm-start steps: with 60 the fine-tuned depth of the 16-frame clip below came out worse than the third
+# default prior on one machine (AbsRel 0.0810 against 0.0778, 2026-12-20); 120 gave 0.0534, 200 0.0495.
+FAST = {"finetune": {"warm_start_steps": 120, "epochs": 2, "resolution": 0.5}, "threads": 2}
 
 
 def _fast_config() -> ProcessConfig:
@@ -91,7 +93,7 @@ def test_interrupted_finetuning_resumes(clip_run, tmp_path, monkeypatch):
 
     def interrupting_step(self, *args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 70:  # in the first epoch, after the warm start's checkpoint
+        if calls["n"] == FAST["finetune"]["warm_start_steps"] + 10:  # in the epochs, after the warm start's checkpoint
             raise KeyboardInterrupt
         return step(self, *args, **kwargs)
 

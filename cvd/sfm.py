@@ -416,18 +416,26 @@ def set_camera_model(db: Path, model: str) -> None:
         d.update_camera(new)
 
 
+# The rotation-only check fits a homography to this many verified pairs at most, spread evenly
+# over them: on street 713 (990 pairs) all of them took 12.8 s and gave a median inlier share of
+# 0.345, 100 of them 1.3 s and 0.350 (docs/pipeline.md, session 29).
+PARALLAX_CHECK_PAIRS = 100
+
+
 def _check_parallax(db: Path, cfg: SfmConfig, root: Path) -> float:
     """Fail early when the camera only rotates: then one homography maps nearly all
     verified matches of every pair (within 1 px), while scenes seen with parallax
-    leave many points off it. The mappers would otherwise invent translation."""
-    fractions = []
+    leave many points off it. The mappers would otherwise invent translation.
+    Checks ``PARALLAX_CHECK_PAIRS`` pairs at most."""
     with pycolmap.Database.open(db) as d:
         pair_ids, geometries = d.read_two_view_geometries()
         keypoints = {im.image_id: d.read_keypoints(im.image_id) for im in d.read_all_images()}
-    for pair_id, g in zip(pair_ids, geometries):
-        m = g.inlier_matches
-        if len(m) < 30:
-            continue
+    pairs = sorted(((p, g.inlier_matches) for p, g in zip(pair_ids, geometries) if len(g.inlier_matches) >= 30),
+                   key=lambda pair: pair[0])
+    if len(pairs) > PARALLAX_CHECK_PAIRS:
+        pairs = [pairs[k] for k in np.linspace(0, len(pairs) - 1, PARALLAX_CHECK_PAIRS).round().astype(int)]
+    fractions = []
+    for pair_id, m in pairs:
         i, j = pycolmap.pair_id_to_image_pair(pair_id)
         _, inliers = cv2.findHomography(keypoints[i][m[:, 0], :2], keypoints[j][m[:, 1], :2], cv2.RANSAC, 1.0)
         if inliers is not None:

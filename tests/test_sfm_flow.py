@@ -200,6 +200,26 @@ def test_rotation_only_clip_stops_with_exit_3(tmp_path):
     assert not (tmp_path / "out" / "report.json").exists()
 
 
+def test_the_rotation_check_fits_a_spread_of_the_pairs(tmp_path, monkeypatch):
+    import pycolmap
+
+    from cvd import sfm
+
+    frames = render_rotation_only(tmp_path / "pan")
+    db = tmp_path / "database.db"
+    pycolmap.Database.open(db).close()
+    pycolmap.extract_features(db, frames, camera_mode=pycolmap.CameraMode.SINGLE, device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    fitted = []
+    find_homography = cv2.findHomography
+    monkeypatch.setattr(sfm.cv2, "findHomography", lambda a, b, *args: fitted.append(len(a)) or find_homography(a, b, *args))
+    monkeypatch.setattr(sfm, "PARALLAX_CHECK_PAIRS", 10)
+    with pytest.raises(CvdError) as e:
+        sfm._check_parallax(db, sfm.SfmConfig(), tmp_path)
+    assert e.value.code == 3 and "in 10 matched frame pairs" in str(e.value)
+    assert len(fitted) == 10 and len(set(fitted)) > 1  # ten different pairs, out of the 66 of 12 frames
+
+
 def test_textureless_clip_stops_with_exit_3(tmp_path):
     import cv2
 

@@ -6,6 +6,7 @@
     python examples/bench_sfm_matching.py IMAGES GT --matching window20 --tracks-per-view 0 300 600
     python examples/bench_sfm_matching.py IMAGES GT --matching window10 --camera-models SIMPLE_RADIAL SIMPLE_PINHOLE --distort -0.02
     python examples/bench_sfm_matching.py IMAGES GT --matching window20 --max-features 4096 2048 1024
+    python examples/bench_sfm_matching.py IMAGES GT --matching window20 --ba-rounds 3 2 1
 
 The SfM images' features are extracted once per ``--max-features`` value (SIFT features per
 image, ``sfm.max_features``; 4096 by default) (``--distort K`` first gives the images a lens
@@ -14,8 +15,8 @@ distortion with the radial coefficient K: COLMAP's SIMPLE_RADIAL at the true foc
 frame with the next N, as the sfm stage runs it; ``quadraticN``: COLMAP's quadratic overlap, only
 the pairs at gaps 2^k for k < N, which the stage used until it failed on orbit 502; ``bothN``:
 the two together) a copy of that database is matched and then mapped with GLOMAP once per camera
-model (SIMPLE_RADIAL by default) and track budget (``sfm.tracks_per_view``; 0 keeps every
-track). Prints the seconds of feature extraction, of matching and of mapping, the mean
+model (SIMPLE_RADIAL by default), track budget (``sfm.tracks_per_view``; 0 keeps every
+track) and number of bundle-adjustment rounds (``--ba-rounds``, GLOMAP's ``ba_num_iterations``). Prints the seconds of feature extraction, of matching and of mapping, the mean
 reprojection error and the camera's distortion, and the median relative rotation error, ATE
 (percent of the trajectory) and focal length error against the ground truth.
 """
@@ -23,6 +24,7 @@ reprojection error and the camera's distortion, and the median relative rotation
 from __future__ import annotations
 
 import argparse
+import itertools
 import shutil
 import sqlite3
 import time
@@ -81,8 +83,9 @@ def extract(images: Path, db: Path, threads: int, max_features: int) -> list[str
 
 
 def run(images: Path, features: Path, names: list[str], cams: Cameras, matching: str, models: list[str],
-        budgets: list[int], work: Path, threads: int) -> Iterator[str]:
-    """Match a copy of the ``features`` database as ``matching`` says, then map it once per camera model and budget."""
+        budgets: list[int], ba_rounds: list[int], work: Path, threads: int) -> Iterator[str]:
+    """Match a copy of the ``features`` database as ``matching`` says, then map it once per camera
+    model, budget and number of GLOMAP bundle-adjustment rounds."""
     work.mkdir()
     db = work / "database.db"
     shutil.copy(features, db)
@@ -98,22 +101,23 @@ def run(images: Path, features: Path, names: list[str], cams: Cameras, matching:
         pairing.quadratic_overlap = quadratic
         pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu)
     t2 = time.perf_counter()
-    for model in models:
-        for budget in budgets:
-            mapping = pycolmap.GlobalPipelineOptions()
-            mapping.num_threads = threads
-            if budget > 0:
-                mapping.mapper.track_required_tracks_per_view = budget
-            sparse, copy = work / f"sparse_{model}_tracks{budget}", work / f"database_{model}_tracks{budget}.db"
-            sparse.mkdir()
-            shutil.copy(db, copy)  # each mapping starts from the same matches
-            if model != "SIMPLE_RADIAL":  # the camera extract() created
-                set_camera_model(copy, model)
-            t3 = time.perf_counter()
-            recs = pycolmap.global_mapping(copy, images, sparse, mapping)
-            t4 = time.perf_counter()
-            yield (f"{matching:10s} match {t2 - t1:5.1f} s  {model:14s} tracks/view "
-                   f"{budget or 'all':>4}  map {t4 - t3:5.1f} s  {_accuracy(recs, names, cams)}")
+    for model, budget, rounds in itertools.product(models, budgets, ba_rounds):
+        mapping = pycolmap.GlobalPipelineOptions()
+        mapping.num_threads = threads
+        mapping.mapper.ba_num_iterations = rounds
+        if budget > 0:
+            mapping.mapper.track_required_tracks_per_view = budget
+        name = f"{model}_tracks{budget}_ba{rounds}"
+        sparse, copy = work / f"sparse_{name}", work / f"database_{name}.db"
+        sparse.mkdir()
+        shutil.copy(db, copy)  # each mapping starts from the same matches
+        if model != "SIMPLE_RADIAL":  # the camera extract() created
+            set_camera_model(copy, model)
+        t3 = time.perf_counter()
+        recs = pycolmap.global_mapping(copy, images, sparse, mapping)
+        t4 = time.perf_counter()
+        yield (f"{matching:10s} match {t2 - t1:5.1f} s  {model:14s} tracks/view {budget or 'all':>4}  "
+               f"BA rounds {rounds}  map {t4 - t3:5.1f} s  {_accuracy(recs, names, cams)}")
 
 
 def _mean_keypoints(db: Path) -> float:
@@ -146,6 +150,8 @@ def main():
                     help="GLOMAP track budgets to map with (0: every track; the sfm stage's default is 600)")
     ap.add_argument("--camera-models", nargs="+", default=["SIMPLE_RADIAL"], metavar="MODEL",
                     help="COLMAP camera models to map with, each from the same matches (default: SIMPLE_RADIAL)")
+    ap.add_argument("--ba-rounds", type=int, nargs="+", default=[3], metavar="N",
+                    help="GLOMAP bundle-adjustment rounds (mapper.ba_num_iterations) to map with (default: 3, GLOMAP's)")
     ap.add_argument("--distort", type=float, default=0.0, metavar="K",
                     help="give the images this radial distortion coefficient first (default 0: as they are)")
     ap.add_argument("--max-features", type=int, nargs="+", default=[4096], metavar="N",
@@ -170,6 +176,8 @@ def main():
         ap.error(f"unknown camera model {unknown[0]!r}: choose from {', '.join(CAMERA_MODELS[1:])}")
     if min(args.max_features) < 1:
         ap.error("--max-features must be >= 1")
+    if min(args.ba_rounds) < 1:
+        ap.error("--ba-rounds must be >= 1")
     if min(args.tracks_per_view) < 0:
         ap.error("--tracks-per-view must be >= 0 (0: every track)")
     cams = ResultFolder(args.gt).read_cameras()
@@ -186,7 +194,7 @@ def main():
               f"{keypoints:.0f} keypoints per image", flush=True)
         for matching in args.matching:
             for line in run(images, work / "features.db", names, cams, matching, args.camera_models,
-                            args.tracks_per_view, work / matching, args.threads):
+                            args.tracks_per_view, args.ba_rounds, work / matching, args.threads):
                 print(line, flush=True)
 
 

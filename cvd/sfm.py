@@ -418,7 +418,7 @@ def set_camera_model(db: Path, model: str) -> None:
 
 # The rotation-only check fits a homography to this many verified pairs at most, spread evenly
 # over them: on street 713 (990 pairs) all of them took 12.8 s and gave a median inlier share of
-# 0.345, 100 of them 1.3 s and 0.350 (docs/pipeline.md, session 29).
+# 0.345, 100 of them about 1.2 s and 0.350 (docs/pipeline.md, session 29).
 PARALLAX_CHECK_PAIRS = 100
 
 

@@ -16,9 +16,10 @@ frame with the next N, as the sfm stage runs it; ``quadraticN``: COLMAP's quadra
 the pairs at gaps 2^k for k < N, which the stage used until it failed on orbit 502; ``bothN``:
 the two together) a copy of that database is matched and then mapped with GLOMAP once per camera
 model (SIMPLE_RADIAL by default), track budget (``sfm.tracks_per_view``; 0 keeps every
-track) and number of bundle-adjustment rounds (``--ba-rounds``, GLOMAP's ``ba_num_iterations``). Prints the seconds of feature extraction, of matching and of mapping, the mean
-reprojection error and the camera's distortion, and the median relative rotation error, ATE
-(percent of the trajectory) and focal length error against the ground truth.
+track) and number of bundle-adjustment rounds (``--ba-rounds``, GLOMAP's ``ba_num_iterations``).
+Prints the seconds of feature extraction, of matching and of mapping, the mean reprojection
+error and the camera's distortion, and the median relative rotation error, ATE (percent of the
+trajectory) and focal length error against the ground truth.
 """
 
 from __future__ import annotations

@@ -45,12 +45,13 @@ def _assert_same_map(run_a, run_b):
     Threads change the last digits (matching and verification keep all of them, and so does the
     global bundle adjustment): CI saw a focal length 0.0066 px (2e-5) off, and incremental-mapper
     poses 9e-6 apart; on 2026-12-20 a fresh machine's CI run gave a focal length 0.086 px (2.8e-4)
-    off with the poses within 1e-3, so the focal length may differ by 0.1 %.
-    A different map, as before seeding, moved poses by 0.077.
+    off with the poses within 1e-3, so the focal length may differ by 0.1 %; on a later run there
+    the poses differed by 1.4e-3, so they may differ by 5e-3 (pose entries; translations in
+    units of the median scene depth). A different map, as before seeding, moved poses by 0.077.
     """
     first, second = (ResultFolder(r.out).read_cameras() for r in (run_a, run_b))
     assert [(f.name, f.registered) for f in second.frames] == [(f.name, f.registered) for f in first.frames]
-    assert np.abs(np.stack(second.poses()) - np.stack(first.poses())).max() < 1e-3
+    assert np.abs(np.stack(second.poses()) - np.stack(first.poses())).max() < 5e-3
     assert np.allclose([f.K for f in second.frames], [f.K for f in first.frames], rtol=1e-3)
 
 

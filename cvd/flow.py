@@ -5,8 +5,10 @@ is kept when it (1) lands inside the image, (2) passes the forward-backward
 check |f_ij(x) + f_ji(x + f_ij(x))| < fb_abs_px + fb_rel * |f_ij(x)|, (3) lies
 within ``epipolar_px`` of its epipolar line under the SfM poses (drops moving
 objects and mismatches whose motion leaves the line) -- and its pixel does not
-leave the line in any other pair of its frame --, and (4) is not in a user mask. Stored as ``work/flow/IIIIII_JJJJJJ.npz`` (float16 flow, bit-packed
-masks), loaded lazily per pair.
+leave the line in any other pair of its frame --, and (4) is not in a user mask.
+Where DIS fails the check over a large region of two adjacent frames, DeepFlow's
+vectors fill it in (``fallback``). Stored as ``work/flow/IIIIII_JJJJJJ.npz``
+(float16 flow, bit-packed masks), loaded lazily per pair.
 """
 
 from __future__ import annotations
@@ -25,6 +27,10 @@ from .result import read_json, write_json_atomic
 from .sfm import Reconstruction
 
 METHODS = ("dis", "deepflow", "farneback")
+FALLBACKS = ("none", "deepflow")
+FALLBACK_SCALE = 0.5  # DeepFlow's resolution in the fallback, relative to the flow's
+FALLBACK_FB_PX = 0.5  # its forward-backward bound (no relative term: its wrong vectors are large and self-consistent)
+FALLBACK_MAX_GAP = 1  # adjacent frames only: at gap 2+ DeepFlow's vectors on orbit's wall were wrong yet self-consistent
 DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
@@ -37,10 +43,18 @@ class FlowConfig:
     masks (``--mask-dir``) mark as moving; moving_per_frame: a pixel whose flow
     passes the forward-backward check but leaves its epipolar line in any pair
     of its frame is treated as moving in every pair of that frame (slow objects
-    stay within the threshold over one frame but not over several)."""
+    stay within the threshold over one frame but not over several);
+    fallback: "deepflow" or "none" -- where the main method's flow of two
+    adjacent frames fails the forward-backward check over a connected region of
+    at least ``fallback_min_area`` of the frame (a near object with repetitive
+    texture, not a thin occlusion strip), DeepFlow is run on the pair at half
+    resolution and its vectors replace the failed ones where they pass a
+    stricter check themselves (off when method is "deepflow" already)."""
 
     method: str = "dis"
     dis_preset: str = "medium"
+    fallback: str = "deepflow"
+    fallback_min_area: float = 0.01
     fb_abs_px: float = 1.0
     fb_rel: float = 0.05
     epipolar_px: float = 2.0
@@ -53,9 +67,13 @@ class FlowConfig:
             raise CvdError(f"unknown flow method {self.method!r}", hint=f"choose one of {', '.join(METHODS)}")
         if self.dis_preset not in DIS_PRESETS:
             raise CvdError(f"unknown DIS preset {self.dis_preset!r}", hint=f"choose one of {', '.join(DIS_PRESETS)}")
+        if self.fallback not in FALLBACKS:
+            raise CvdError(f"unknown flow fallback {self.fallback!r}", hint=f"choose one of {', '.join(FALLBACKS)}")
         check_settings("flow", [("fb_abs_px", self.fb_abs_px, self.fb_abs_px > 0, "> 0"),
                                 ("fb_rel", self.fb_rel, self.fb_rel >= 0, ">= 0"),
-                                ("epipolar_px", self.epipolar_px, self.epipolar_px > 0, "> 0")])
+                                ("epipolar_px", self.epipolar_px, self.epipolar_px > 0, "> 0"),
+                                ("fallback_min_area", self.fallback_min_area, 0 < self.fallback_min_area <= 1,
+                                 "in (0, 1]")])
 
 
 @dataclass
@@ -86,15 +104,70 @@ def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     return np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
 
 
-def forward_backward_mask(f_ij: np.ndarray, f_ji: np.ndarray, abs_px: float, rel: float) -> np.ndarray:
-    """(H, W) mask of vectors that land inside the image and agree with the reverse flow."""
+def _landing(f_ij: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each pixel's vector lands (x, y) and whether that is inside the image, all (H, W)."""
     h, w = f_ij.shape[:2]
     gx, gy = _grid(h, w)
     x, y = gx + f_ij[..., 0], gy + f_ij[..., 1]
-    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    return x, y, (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+
+
+def forward_backward_mask(f_ij: np.ndarray, f_ji: np.ndarray, abs_px: float, rel: float) -> np.ndarray:
+    """(H, W) mask of vectors that land inside the image and agree with the reverse flow."""
+    x, y, inside = _landing(f_ij)
     back = cv2.remap(f_ji, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     err = np.linalg.norm(f_ij + back, axis=-1)
     return inside & (err < abs_px + rel * np.linalg.norm(f_ij, axis=-1))
+
+
+def failed_regions(f_ij: np.ndarray, f_ji: np.ndarray, cfg: FlowConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) masks, in frame i and frame j, of connected regions of at least
+    ``cfg.fallback_min_area`` of the frame whose flow lands inside the image but
+    fails the forward-backward check (after a 5x5 opening that removes thin strips)."""
+    out = []
+    h, w = f_ij.shape[:2]
+    kernel = np.ones((5, 5), np.uint8)
+    for f_ab, f_ba in ((f_ij, f_ji), (f_ji, f_ij)):
+        failed = _landing(f_ab)[2] & ~forward_backward_mask(f_ab, f_ba, cfg.fb_abs_px, cfg.fb_rel)
+        failed = cv2.morphologyEx(failed.astype(np.uint8), cv2.MORPH_OPEN, kernel)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(failed, connectivity=8)
+        big = [k for k in range(1, n) if stats[k, cv2.CC_STAT_AREA] >= cfg.fallback_min_area * h * w]
+        out.append(np.isin(labels, big))
+    return out[0], out[1]
+
+
+def photometric_error(img_i: np.ndarray, img_j: np.ndarray, f_ij: np.ndarray) -> np.ndarray:
+    """(H, W) mean absolute grey-level difference over 5x5 pixels between frame i
+    and frame j warped back along f_ij (uint8 frames, 0-255 scale)."""
+    x, y, _ = _landing(f_ij)
+    warped = cv2.remap(img_j.astype(np.float32), x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.blur(np.abs(img_i.astype(np.float32) - warped), (5, 5))
+
+
+def repair_flow(img_i, img_j, f_ij, f_ji, cfg: FlowConfig, deepflow):
+    """Replace the main method's vectors in its large failed regions by DeepFlow's
+    where DeepFlow's pass the forward-backward check (bound ``FALLBACK_FB_PX``) and
+    match the frames better (:func:`photometric_error`). DeepFlow runs on the whole
+    frames at ``FALLBACK_SCALE`` of the resolution (on a window around the regions
+    it loses the context it needs). Returns both fields and the (H, W) masks of the
+    replaced vectors in frame i and frame j."""
+    fail_i, fail_j = failed_regions(f_ij, f_ji, cfg)
+    if not (fail_i.any() or fail_j.any()):
+        return f_ij, f_ji, fail_i, fail_j
+    h, w = fail_i.shape
+    small = (round(w * FALLBACK_SCALE), round(h * FALLBACK_SCALE))
+    a, b = (cv2.resize(img, small, interpolation=cv2.INTER_AREA) for img in (img_i, img_j))
+    up = lambda f: cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR) * np.float32([w / small[0], h / small[1]])
+    d_ij, d_ji = up(deepflow(a, b)), up(deepflow(b, a))
+    f_ij, f_ji = f_ij.copy(), f_ji.copy()
+    replaced = []
+    for f, d_ab, d_ba, fail, img_a, img_b in ((f_ij, d_ij, d_ji, fail_i, img_i, img_j),
+                                              (f_ji, d_ji, d_ij, fail_j, img_j, img_i)):
+        use = fail & forward_backward_mask(d_ab, d_ba, FALLBACK_FB_PX, 0.0)
+        use &= photometric_error(img_a, img_b, d_ab) < photometric_error(img_a, img_b, f)
+        f[use] = d_ab[use]
+        replaced.append(use)
+    return f_ij, f_ji, replaced[0], replaced[1]
 
 
 def epipolar_distance(f_ij: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, j_from_i: np.ndarray) -> np.ndarray | None:
@@ -190,6 +263,8 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
     frames = rec.cameras.frames
     size = (rec.cameras.width, rec.cameras.height)
     estimate = _estimator(cfg)
+    use_fallback = cfg.fallback == "deepflow" and cfg.method != "deepflow"
+    deepflow = _estimator(FlowConfig(method="deepflow")) if use_fallback else None
     user = _user_masks(rec, size) if cfg.use_masks else [None] * len(frames)
     grey_cache: dict[int, np.ndarray] = {}
 
@@ -205,13 +280,17 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
 
     h, w = size[1], size[0]
     moving = [np.zeros((h, w), bool) for _ in frames]
-    fractions = []
+    fractions, repaired = [], []
     for i, j in tqdm(pairs, desc="flow", unit="pair", disable=not progress):
         f_ij = estimate(grey(i), grey(j))
         f_ji = estimate(grey(j), grey(i))
+        rep_ij = rep_ji = np.zeros((h, w), bool)
+        if deepflow is not None and j - i <= FALLBACK_MAX_GAP:
+            f_ij, f_ji, rep_ij, rep_ji = repair_flow(grey(i), grey(j), f_ij, f_ji, cfg, deepflow)
+            repaired.append((rep_ij.mean() + rep_ji.mean()) / 2)
         (m_ij, m_ji), (off_ij, off_ji) = pair_masks(f_ij, f_ji, frames[i], frames[j], cfg, user[i], user[j])
-        moving[i] |= off_ij
-        moving[j] |= off_ji
+        moving[i] |= off_ij & ~rep_ij  # a fallback vector off its line drops itself, not its pixel everywhere
+        moving[j] |= off_ji & ~rep_ji
         _save_pair(root, i, j, f_ij, f_ji, m_ij, m_ji)
         fractions.append((float(m_ij.mean()), float(m_ji.mean())))
     if cfg.moving_per_frame:
@@ -224,5 +303,7 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
     mean_valid = float(np.mean(fractions)) if fractions else 0.0
     stage.finish(key, {"pairs": len(pairs), "mean_valid_fraction": mean_valid,
                        "moving_fraction": float(np.mean([m.mean() for m in moving])) if moving else 0.0,
+                       "repaired_pairs": int(sum(r > 0 for r in repaired)),
+                       "repaired_fraction": float(np.mean(repaired)) if repaired else 0.0,  # of adjacent pairs
                        "bytes": int(sum(p.stat().st_size for p in root.glob("*.npz")))})
     return FlowStore(root), key

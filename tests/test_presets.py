@@ -81,6 +81,8 @@ def test_docs_presets_lists_every_key():
     ("sfm.min_registered=1.5", "sfm.min_registered must be in"),
     ("pairs.max_gap=0", "pairs.max_gap must be none or >= 1"),
     ("flow.dis_preset='slow'", "unknown DIS preset"),
+    ("flow.fallback='raft'", "unknown flow fallback"),
+    ("flow.fallback_min_area=0", "flow.fallback_min_area must be in"),
     ("prior.name='resnet'", "unknown prior"),
     ("prior.weights='missing.safetensors'", "weights file not found"),
     ("finetune.fuse_rounds=0", "fuse_rounds"),

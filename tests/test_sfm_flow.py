@@ -148,6 +148,44 @@ def test_flow_is_accurate_and_masks_keep_most_visible_pixels(room_run):
     assert np.median(parallax[near]) > 1.5 * np.median(parallax[far]) > 0  # parallax falls with depth
 
 
+def test_deepflow_fills_in_where_dis_fails_on_a_near_striped_box():
+    """Frames 50 and 51 of street 713 (the acceptance clip) at the pipeline's 384x216: a striped box
+    passes under 2.5 m, DIS's flow on it fails the forward-backward check, DeepFlow's is right."""
+    import torch
+
+    from cvd import geometry
+    from cvd.flow import FlowConfig, _estimator, forward_backward_mask, repair_flow
+    from cvd.synth.camera import intrinsics_from_fov
+    from cvd.synth.render import Renderer
+    from cvd.synth.scenes import build_scene
+
+    scene = build_scene("street", 713)
+    K = intrinsics_from_fov(384, 216, float(np.random.default_rng([713, 1]).uniform(55, 70)))
+    renderer = Renderer(scene)
+    views = [renderer.render(K, scene.path.cam_from_world(k / 59), 384, 216, k / 59) for k in (50, 51)]
+    grey = [cv2.cvtColor(np.round(v.rgb * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY) for v in views]
+    t = lambda x: torch.from_numpy(np.asarray(x, np.float64))[None]
+    truth, _, visible = geometry.rigid_flow(t(views[0].depth), t(views[1].depth), t(K), t(K), geometry.relative_pose(
+        t(scene.path.cam_from_world(50 / 59)), t(scene.path.cam_from_world(51 / 59))))
+    truth, visible = truth[0].numpy(), visible[0].numpy()
+    box = visible & (views[0].depth > 0) & (views[0].depth < 2.5)
+    assert box.mean() > 0.05
+
+    cfg = FlowConfig()
+    f_ij, f_ji = (_estimator(cfg)(a, b) for a, b in ((grey[0], grey[1]), (grey[1], grey[0])))
+    r_ij, r_ji, replaced_i, _ = repair_flow(grey[0], grey[1], f_ij, f_ji, cfg, _estimator(FlowConfig(method="deepflow")))
+
+    def right_and_wrong(f, r):
+        kept, err = forward_backward_mask(f, r, cfg.fb_abs_px, cfg.fb_rel), np.linalg.norm(f - truth, axis=-1)
+        return (kept & (err < 1))[box].mean(), (kept & visible & (err > 3)).mean()
+
+    (right_before, wrong_before), (right_after, wrong_after) = right_and_wrong(f_ij, f_ji), right_and_wrong(r_ij, r_ji)
+    assert right_before < 0.1 and right_after > 0.4  # most of the box's flow is recovered (0.0006 -> 0.49)
+    assert wrong_after < wrong_before + 0.002  # without adding wrong vectors (0.0066 -> 0.0053 of the frame)
+    assert replaced_i[box].mean() > 0.5 and replaced_i[~box].mean() < 0.05
+    assert np.array_equal(r_ij[~replaced_i], f_ij[~replaced_i])  # DIS's vectors stay where not replaced
+
+
 def test_stages_are_cached_and_rerun_on_change(room_run, tmp_path):
     gt, result = room_run
     record = result.out / "work" / "sfm" / "stage.json"

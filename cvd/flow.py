@@ -30,7 +30,7 @@ METHODS = ("dis", "deepflow", "farneback")
 FALLBACKS = ("none", "deepflow")
 FALLBACK_SCALE = 0.5  # DeepFlow's resolution in the fallback, relative to the flow's
 FALLBACK_FB_PX = 0.5  # its forward-backward bound (no relative term: its wrong vectors are large and self-consistent)
-FALLBACK_MAX_GAP = 1  # adjacent frames only: at gap 2+ DeepFlow's vectors on orbit's wall were wrong yet self-consistent
+FALLBACK_MAX_GAP = 1  # adjacent frames: at gap 2+ DeepFlow's vectors on orbit's wall were wrong yet consistent
 DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 

@@ -173,7 +173,8 @@ def test_deepflow_fills_in_where_dis_fails_on_a_near_striped_box():
 
     cfg = FlowConfig()
     f_ij, f_ji = (_estimator(cfg)(a, b) for a, b in ((grey[0], grey[1]), (grey[1], grey[0])))
-    r_ij, r_ji, replaced_i, _ = repair_flow(grey[0], grey[1], f_ij, f_ji, cfg, _estimator(FlowConfig(method="deepflow")))
+    deepflow = _estimator(FlowConfig(method="deepflow"))
+    r_ij, r_ji, replaced_i, _ = repair_flow(grey[0], grey[1], f_ij, f_ji, cfg, deepflow)
 
     def right_and_wrong(f, r):
         kept, err = forward_backward_mask(f, r, cfg.fb_abs_px, cfg.fb_rel), np.linalg.norm(f - truth, axis=-1)

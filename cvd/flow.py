@@ -13,6 +13,9 @@ vectors fill it in (``fallback``). Stored as ``work/flow/IIIIII_JJJJJJ.npz``
 
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -251,9 +254,17 @@ def _save_pair(root: Path, i: int, j: int, f_ij, f_ji, m_ij, m_ji) -> None:
              mask_ij=np.packbits(m_ij), mask_ji=np.packbits(m_ji))
 
 
+def _drop_moving(root: Path, i: int, j: int, moving: list[np.ndarray]) -> tuple[float, float]:
+    """Drop from one stored pair the pixels its frames mark as moving; returns the valid shares."""
+    pf = _load_pair(root, i, j)
+    m_ij, m_ji = pf.mask_ij & ~moving[i], pf.mask_ji & ~moving[j]
+    _save_pair(root, i, j, pf.flow_ij, pf.flow_ji, m_ij, m_ji)
+    return float(m_ij.mean()), float(m_ji.mean())
+
+
 def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: FlowConfig, upstream_key: str,
-        progress: bool = True) -> tuple[FlowStore, str]:
-    """Run (or reuse) the flow stage."""
+        progress: bool = True, threads: int = 0) -> tuple[FlowStore, str]:
+    """Run (or reuse) the flow stage; pairs are computed ``threads`` at a time (0: one per core)."""
     cfg.validate()
     stage = StageDir(work, "flow")
     key = fingerprint("flow", cfg, upstream_key)
@@ -262,43 +273,49 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
     root = stage.begin()
     frames = rec.cameras.frames
     size = (rec.cameras.width, rec.cameras.height)
-    estimate = _estimator(cfg)
     use_fallback = cfg.fallback == "deepflow" and cfg.method != "deepflow"
-    deepflow = _estimator(FlowConfig(method="deepflow")) if use_fallback else None
     user = _user_masks(rec, size) if cfg.use_masks else [None] * len(frames)
-    grey_cache: dict[int, np.ndarray] = {}
+    per_thread = threading.local()  # OpenCV's flow objects are not shared between threads
 
+    @lru_cache(maxsize=64)
     def grey(k: int) -> np.ndarray:
-        if k not in grey_cache:
-            if len(grey_cache) > 64:
-                grey_cache.pop(next(iter(grey_cache)))
-            img = cv2.imread(str(rec.image_path(frames[k].name)), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise CvdError(f"cannot read {rec.image_path(frames[k].name)}", hint="rerun the sfm stage")
-            grey_cache[k] = img
-        return grey_cache[k]
+        img = cv2.imread(str(rec.image_path(frames[k].name)), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise CvdError(f"cannot read {rec.image_path(frames[k].name)}", hint="rerun the sfm stage")
+        return img
 
     h, w = size[1], size[0]
+
+    def one_pair(pair: tuple[int, int]):
+        """Flow and masks of one pair, saved; returns its off-line pixels, valid shares and repaired share."""
+        i, j = pair
+        if not hasattr(per_thread, "estimate"):
+            per_thread.estimate = _estimator(cfg)
+            per_thread.deepflow = _estimator(FlowConfig(method="deepflow")) if use_fallback else None
+        f_ij = per_thread.estimate(grey(i), grey(j))
+        f_ji = per_thread.estimate(grey(j), grey(i))
+        rep_ij = rep_ji = np.zeros((h, w), bool)
+        repaired = None
+        if per_thread.deepflow is not None and j - i <= FALLBACK_MAX_GAP:
+            f_ij, f_ji, rep_ij, rep_ji = repair_flow(grey(i), grey(j), f_ij, f_ji, cfg, per_thread.deepflow)
+            repaired = (rep_ij.mean() + rep_ji.mean()) / 2
+        (m_ij, m_ji), (off_ij, off_ji) = pair_masks(f_ij, f_ji, frames[i], frames[j], cfg, user[i], user[j])
+        _save_pair(root, i, j, f_ij, f_ji, m_ij, m_ji)
+        # a fallback vector off its line drops itself, not its pixel everywhere
+        return off_ij & ~rep_ij, off_ji & ~rep_ji, (float(m_ij.mean()), float(m_ji.mean())), repaired
+
     moving = [np.zeros((h, w), bool) for _ in frames]
     fractions, repaired = [], []
-    for i, j in tqdm(pairs, desc="flow", unit="pair", disable=not progress):
-        f_ij = estimate(grey(i), grey(j))
-        f_ji = estimate(grey(j), grey(i))
-        rep_ij = rep_ji = np.zeros((h, w), bool)
-        if deepflow is not None and j - i <= FALLBACK_MAX_GAP:
-            f_ij, f_ji, rep_ij, rep_ji = repair_flow(grey(i), grey(j), f_ij, f_ji, cfg, deepflow)
-            repaired.append((rep_ij.mean() + rep_ji.mean()) / 2)
-        (m_ij, m_ji), (off_ij, off_ji) = pair_masks(f_ij, f_ji, frames[i], frames[j], cfg, user[i], user[j])
-        moving[i] |= off_ij & ~rep_ij  # a fallback vector off its line drops itself, not its pixel everywhere
-        moving[j] |= off_ji & ~rep_ji
-        _save_pair(root, i, j, f_ij, f_ji, m_ij, m_ji)
-        fractions.append((float(m_ij.mean()), float(m_ji.mean())))
-    if cfg.moving_per_frame:
-        for k, (i, j) in enumerate(pairs):
-            pf = _load_pair(root, i, j)
-            m_ij, m_ji = pf.mask_ij & ~moving[i], pf.mask_ji & ~moving[j]
-            _save_pair(root, i, j, pf.flow_ij, pf.flow_ji, m_ij, m_ji)
-            fractions[k] = (float(m_ij.mean()), float(m_ji.mean()))
+    with ThreadPoolExecutor(max_workers=threads or os.cpu_count() or 1) as pool:
+        results = tqdm(pool.map(one_pair, pairs), total=len(pairs), desc="flow", unit="pair", disable=not progress)
+        for (i, j), (off_i, off_j, fraction, share) in zip(pairs, results):
+            moving[i] |= off_i
+            moving[j] |= off_j
+            fractions.append(fraction)
+            if share is not None:
+                repaired.append(share)
+        if cfg.moving_per_frame:
+            fractions = list(pool.map(lambda pair: _drop_moving(root, *pair, moving), pairs))
     write_json_atomic(root / "index.json", {"pairs": pairs, "valid_fraction": fractions})
     mean_valid = float(np.mean(fractions)) if fractions else 0.0
     stage.finish(key, {"pairs": len(pairs), "mean_valid_fraction": mean_valid,

@@ -201,7 +201,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         pair_list, key = timed("pairs", lambda: pairs.run(rec, work, config.pairs, key))
         summaries["pairs"] = {"pairs": len(pair_list), "per_frame": round(len(pair_list) / len(rec.cameras.frames), 2)}
     if wanted("flow"):
-        store, key = timed("flow", lambda: flow.run(rec, pair_list, work, config.flow, key, progress))
+        store, key = timed("flow", lambda: flow.run(rec, pair_list, work, config.flow, key, progress, config.threads))
         summaries["flow"] = {"pairs": len(store.pairs)}
     if wanted("prior"):
         device = select_device(config.device, config.threads)

@@ -148,6 +148,22 @@ def test_flow_is_accurate_and_masks_keep_most_visible_pixels(room_run):
     assert np.median(parallax[near]) > 1.5 * np.median(parallax[far]) > 0  # parallax falls with depth
 
 
+def test_flow_on_one_thread_matches_flow_on_several(room_run, tmp_path):
+    """Pairs run in parallel; the stored flow and masks do not depend on how many at a time."""
+    from cvd import flow
+    from cvd.sfm import Reconstruction
+
+    _, result = room_run
+    work = result.out / "work"
+    stored = flow.FlowStore(work / "flow")
+    one, _ = flow.run(Reconstruction.load(work / "sfm"), stored.pairs, tmp_path, flow.FlowConfig(), "same upstream",
+                      progress=False, threads=1)
+    assert one.pairs == stored.pairs and one.valid_fraction == stored.valid_fraction
+    for i, j in stored.pairs[::5]:
+        a, b = one.load(i, j), stored.load(i, j)
+        assert np.array_equal(a.flow_ij, b.flow_ij) and np.array_equal(a.mask_ji, b.mask_ji)
+
+
 def test_deepflow_fills_in_where_dis_fails_on_a_near_striped_box():
     """Frames 50 and 51 of street 713 (the acceptance clip) at the pipeline's 384x216: a striped box
     passes under 2.5 m, DIS's flow on it fails the forward-backward check, DeepFlow's is right."""

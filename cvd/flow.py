@@ -115,6 +115,12 @@ def _landing(f_ij: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x, y, (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
 
 
+@lru_cache(maxsize=4)
+def _grid64(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_grid` in float64, for the epipolar distance."""
+    return tuple(g.astype(np.float64) for g in _grid(h, w))
+
+
 def forward_backward_mask(f_ij: np.ndarray, f_ji: np.ndarray, abs_px: float, rel: float) -> np.ndarray:
     """(H, W) mask of vectors that land inside the image and agree with the reverse flow."""
     x, y, inside = _landing(f_ij)
@@ -181,14 +187,10 @@ def epipolar_distance(f_ij: np.ndarray, K_i: np.ndarray, K_j: np.ndarray, j_from
         return None
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     F = np.linalg.inv(K_j).T @ tx @ R @ np.linalg.inv(K_i)
-    h, w = f_ij.shape[:2]
-    gx, gy = _grid(h, w)
-    x = np.stack([gx, gy, np.ones_like(gx)], -1).reshape(-1, 3).astype(np.float64)
-    xp = x.copy()
-    xp[:, :2] += f_ij.reshape(-1, 2)
-    lines = x @ F.T
-    d = np.abs((lines * xp).sum(1)) / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12)
-    return d.reshape(h, w).astype(np.float32)
+    gx, gy = _grid64(*f_ij.shape[:2])
+    a, b, c = (F[k, 0] * gx + F[k, 1] * gy + F[k, 2] for k in range(3))  # the line of each pixel
+    d = np.abs(a * (gx + f_ij[..., 0]) + b * (gy + f_ij[..., 1]) + c) / np.maximum(np.hypot(a, b), 1e-12)
+    return d.astype(np.float32)
 
 
 def _pair_path(root: Path, i: int, j: int) -> Path:

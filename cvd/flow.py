@@ -297,18 +297,19 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
         f_ij = per_thread.estimate(grey(i), grey(j))
         f_ji = per_thread.estimate(grey(j), grey(i))
         rep_ij = rep_ji = np.zeros((h, w), bool)
-        repaired = None
+        share = None
         if per_thread.deepflow is not None and j - i <= FALLBACK_MAX_GAP:
             f_ij, f_ji, rep_ij, rep_ji = repair_flow(grey(i), grey(j), f_ij, f_ji, cfg, per_thread.deepflow)
-            repaired = (rep_ij.mean() + rep_ji.mean()) / 2
+            share = (rep_ij.mean() + rep_ji.mean()) / 2
         (m_ij, m_ji), (off_ij, off_ji) = pair_masks(f_ij, f_ji, frames[i], frames[j], cfg, user[i], user[j])
         _save_pair(root, i, j, f_ij, f_ji, m_ij, m_ji)
         # a fallback vector off its line drops itself, not its pixel everywhere
-        return off_ij & ~rep_ij, off_ji & ~rep_ji, (float(m_ij.mean()), float(m_ji.mean())), repaired
+        return off_ij & ~rep_ij, off_ji & ~rep_ji, (float(m_ij.mean()), float(m_ji.mean())), share
 
     moving = [np.zeros((h, w), bool) for _ in frames]
     fractions, repaired = [], []
     with ThreadPoolExecutor(max_workers=threads or os.cpu_count() or 1) as pool:
+        # on Ctrl-C or an error, map's iterator cancels the queued pairs: only the running ones finish
         results = tqdm(pool.map(one_pair, pairs), total=len(pairs), desc="flow", unit="pair", disable=not progress)
         for (i, j), (off_i, off_j, fraction, share) in zip(pairs, results):
             moving[i] |= off_i

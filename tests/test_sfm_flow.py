@@ -164,6 +164,32 @@ def test_flow_on_one_thread_matches_flow_on_several(room_run, tmp_path):
         assert np.array_equal(a.flow_ij, b.flow_ij) and np.array_equal(a.mask_ji, b.mask_ji)
 
 
+def test_an_interrupted_flow_stage_stops_at_once_and_reruns(room_run, tmp_path, monkeypatch):
+    """Ctrl-C during the flow stage drops the queued pairs instead of computing them, and the
+    unfinished stage is not taken as done on the next run."""
+    from cvd import flow
+    from cvd.sfm import Reconstruction
+
+    _, result = room_run
+    work = result.out / "work"
+    rec, pairs = Reconstruction.load(work / "sfm"), flow.FlowStore(work / "flow").pairs
+    computed, real_masks = [], flow.pair_masks
+
+    def interrupting_masks(*args, **kwargs):
+        computed.append(1)
+        if len(computed) == 3:
+            raise KeyboardInterrupt
+        return real_masks(*args, **kwargs)
+
+    monkeypatch.setattr(flow, "pair_masks", interrupting_masks)
+    with pytest.raises(KeyboardInterrupt):
+        flow.run(rec, pairs, tmp_path, flow.FlowConfig(), "upstream", progress=False, threads=2)
+    assert len(computed) <= 5 < len(pairs)  # the pairs running at the time finish, no others
+    monkeypatch.setattr(flow, "pair_masks", real_masks)
+    store, _ = flow.run(rec, pairs, tmp_path, flow.FlowConfig(), "upstream", progress=False, threads=2)
+    assert store.pairs == pairs
+
+
 def test_deepflow_fills_in_where_dis_fails_on_a_near_striped_box():
     """Frames 50 and 51 of street 713 (the acceptance clip) at the pipeline's 384x216: a striped box
     passes under 2.5 m, DIS's flow on it fails the forward-backward check, DeepFlow's is right."""

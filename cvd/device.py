@@ -1,6 +1,8 @@
-"""Device and thread selection shared by every torch stage."""
+"""Device and thread selection shared by the stages."""
 
 from __future__ import annotations
+
+import os
 
 import torch
 
@@ -14,6 +16,11 @@ def check_device_name(name: str) -> None:
     """Raise CvdError unless ``name`` is one of DEVICES."""
     if name not in DEVICES:
         raise CvdError(f"unknown device {name!r}", hint=f"choose one of {', '.join(DEVICES)}")
+
+
+def cpu_threads(threads: int) -> int:
+    """The CPU threads a stage uses: ``threads``, or one per core for 0."""
+    return threads if threads > 0 else os.cpu_count() or 1
 
 
 def select_device(name: str = "auto", threads: int = 0) -> torch.device:

@@ -13,7 +13,6 @@ vectors fill it in (``fallback``). Stored as ``work/flow/IIIIII_JJJJJJ.npz``
 
 from __future__ import annotations
 
-import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .cache import StageDir, fingerprint
+from .device import cpu_threads
 from .errors import CvdError, check_settings
 from .result import read_json, write_json_atomic
 from .sfm import Reconstruction
@@ -308,7 +308,7 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
 
     moving = [np.zeros((h, w), bool) for _ in frames]
     fractions, repaired = [], []
-    with ThreadPoolExecutor(max_workers=threads or os.cpu_count() or 1) as pool:
+    with ThreadPoolExecutor(max_workers=cpu_threads(threads)) as pool:
         # on Ctrl-C or an error, map's iterator cancels the queued pairs: only the running ones finish
         results = tqdm(pool.map(one_pair, pairs), total=len(pairs), desc="flow", unit="pair", disable=not progress)
         for (i, j), (off_i, off_j, fraction, share) in zip(pairs, results):

@@ -22,7 +22,6 @@ import cv2  # noqa: F401  -- must be imported before pycolmap: the other order c
 import pycolmap  # isort: skip
 
 import logging
-import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .cache import StageDir, fingerprint
+from .device import cpu_threads
 from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .frames import Frames
 from .geometry import rescale_intrinsics
@@ -478,7 +478,7 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
     pycolmap.logging.minloglevel = pycolmap.logging.ERROR
     try:
         # a count, not COLMAP's -1: with -1 it warns about SIFT memory per thread, which frames this small do not need
-        rec, mapper, diagnostics = _run_colmap(frames, cfg, root, threads if threads > 0 else os.cpu_count() or 1)
+        rec, mapper, diagnostics = _run_colmap(frames, cfg, root, cpu_threads(threads))
     finally:
         pycolmap.logging.minloglevel = level
     n = len(frames.frames)

@@ -11,7 +11,7 @@ is the same in both presets; where a preset's own settings differ, the cache rer
 stages) and their end-to-end time adds the first run's time for the stages they reused, their
 peak memory is then the larger of both runs'. The "prior" row is the prior stage's depth
 (scaled to the SfM units) of the first run. All depth metrics use one scale per sequence.
-Prints a table and writes OUT/results.json.
+Prints a table and writes OUT/results.json (rows of earlier calls for other clips are kept).
 """
 
 from __future__ import annotations
@@ -88,16 +88,20 @@ def run_clip(scene: str, seed: int, args) -> list[dict]:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=Path("runs/bench_process"))
-    ap.add_argument("--clips", nargs="+", default=["room:501", "orbit:502", "street:503"], help="scene:seed ...")
-    ap.add_argument("--presets", nargs="+", default=["default", "paper"])
-    ap.add_argument("--frames", type=int, default=60)
-    ap.add_argument("--size", default="640x360")
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_process"),
+                    help="folder of the rendered clips, their runs and results.json (default: %(default)s)")
+    ap.add_argument("--clips", nargs="+", default=["room:501", "orbit:502", "street:503"],
+                    help="clips to render and process, as scene:seed (scenes: room, orbit, street)")
+    ap.add_argument("--presets", nargs="+", default=["default", "paper"],
+                    help="presets to run on each clip; the first one's preprocessing is reused by the others")
+    ap.add_argument("--frames", type=int, default=60, help="frames per rendered clip (default: %(default)s)")
+    ap.add_argument("--size", default="640x360", help="rendered frame size WxH (default: %(default)s)")
     ap.add_argument("--process-args", default="", help='extra cvd process options, e.g. "--threads 2"')
     ap.add_argument("--reuse", action="store_true", help="score complete runs already in OUT instead of rerunning them")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "results.json"
+    earlier = json.loads(results_path.read_text()) if results_path.is_file() else []
     rows = []
     print(f"{'clip':22s} {'preset':8s} {'AbsRel':>7s} {'delta1':>7s} {'consist':>8s} {'finetune s':>10s} "
           f"{'end-to-end s':>12s} {'peak MB':>8s}")
@@ -112,7 +116,9 @@ def main():
                       if "finetune_s" in row else f"{'':10s} {'':12s} {'':8s}")
             print(f"{row['clip']:22s} {row['preset']:8s} {row['abs_rel']:7.4f} {row['delta1']:7.3f} "
                   f"{row['consistency']:8.4f} {timing}", flush=True)
-            results_path.write_text(json.dumps(rows, indent=1))
+            done = {(r["clip"], r["preset"]) for r in rows}  # earlier calls' rows for other clips stay
+            kept = [r for r in earlier if (r["clip"], r["preset"]) not in done]
+            results_path.write_text(json.dumps(kept + rows, indent=1))
 
 
 if __name__ == "__main__":

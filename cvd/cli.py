@@ -387,8 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
                    help="where the networks run; auto = CUDA when present (default: preset, auto)")
     p.add_argument("--threads", type=int, default=None,
-                   help="CPU threads for torch and COLMAP (its incremental mapper always uses one), 0 = all "
-                        "(default: preset, 0)")
+                   help="CPU threads for torch, OpenCV and COLMAP (its incremental mapper always uses one), "
+                        "0 = all (default: preset, 0)")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default=None,
                    help="number format of the fine-tuning passes; auto = bfloat16 where the CPU (AMX, AVX512-BF16) "
                         "or GPU computes it natively, else float32; depth is always written in float32 "

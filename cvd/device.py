@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+import cv2
 import torch
 
 from .errors import CvdError
@@ -23,11 +24,17 @@ def cpu_threads(threads: int) -> int:
     return threads if threads > 0 else os.cpu_count() or 1
 
 
+def limit_cpu_threads(threads: int) -> None:
+    """Cap the thread pools of torch and OpenCV at ``threads``; 0 leaves them at one per core."""
+    if threads > 0:
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+
+
 def select_device(name: str = "auto", threads: int = 0) -> torch.device:
     """``auto`` uses CUDA when present; ``threads`` > 0 caps CPU threads. Denormal floats are
     flushed to zero: a saturated sigmoid otherwise slows CPU training several-fold."""
-    if threads > 0:
-        torch.set_num_threads(threads)
+    limit_cpu_threads(threads)
     torch.set_flush_denormal(True)
     check_device_name(name)
     if name == "cuda" and not torch.cuda.is_available():

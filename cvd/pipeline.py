@@ -19,7 +19,7 @@ from pathlib import Path
 
 from . import export, finetune, flow, frames, pairs, prior, sfm
 from .cache import STAGES, fingerprint
-from .device import check_device_name, select_device
+from .device import check_device_name, limit_cpu_threads, select_device
 from .errors import CvdError
 from .result import ResultFolder, read_image
 
@@ -190,6 +190,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         peak[name] = round(_peak_rss_mb(), 1)
         return value
 
+    limit_cpu_threads(config.threads)  # OpenCV's pool too, from the first stage on
     t_start = time.perf_counter()
     fr, key = timed("frames", lambda: frames.run(input_path, work, config.frames, progress))
     summaries["frames"] = {"frames": len(fr.frames), "depth_size": fr.depth_size, "sfm_size": fr.sfm_size}

@@ -100,3 +100,23 @@ def test_a_bad_setting_of_any_stage_stops_the_run_before_the_first_stage(setting
     with pytest.raises(CvdError, match=words):
         process(tmp_path / "clip", tmp_path / "out", config, progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_the_threads_setting_caps_the_pools_of_torch_and_opencv(tmp_path):
+    """A run with ``threads = 1`` (e.g. one of several batch jobs) leaves torch and OpenCV one thread
+    each from its first stage on (in a child process: the caps are process-wide)."""
+    import subprocess
+    import sys
+
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    (tmp_path / "in").mkdir()
+    for k in range(8):
+        cv2.imwrite(str(tmp_path / "in" / f"{k:02d}.png"), rng.integers(0, 255, (96, 128, 3), dtype=np.uint8))
+    code = ("import cv2, torch\nfrom cvd.pipeline import ProcessConfig, process\n"
+            f"process({str(tmp_path / 'in')!r}, {str(tmp_path / 'out')!r}, ProcessConfig(threads=1), stop_after='frames', "
+            "progress=False)\nprint(cv2.getNumThreads(), torch.get_num_threads())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert [int(v) for v in out] == [1, 1]  # one per core (2 here) without the cap

@@ -198,11 +198,12 @@ def test_deepflow_fills_in_where_dis_fails_on_a_near_striped_box():
     from cvd import geometry
     from cvd.flow import FlowConfig, _estimator, forward_backward_mask, repair_flow
     from cvd.synth.camera import intrinsics_from_fov
+    from cvd.synth.clip import SynthConfig, clip_hfov
     from cvd.synth.render import Renderer
     from cvd.synth.scenes import build_scene
 
     scene = build_scene("street", 713)
-    K = intrinsics_from_fov(384, 216, float(np.random.default_rng([713, 1]).uniform(55, 70)))
+    K = intrinsics_from_fov(384, 216, clip_hfov(SynthConfig(scene="street", seed=713)))
     renderer = Renderer(scene)
     views = [renderer.render(K, scene.path.cam_from_world(k / 59), 384, 216, k / 59) for k in (50, 51)]
     grey = [cv2.cvtColor(np.round(v.rgb * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY) for v in views]

@@ -49,6 +49,14 @@ class SynthConfig:
             raise CvdError("--fps must be positive, --noise and --moving-objects non-negative")
 
 
+def clip_hfov(config: SynthConfig, rng: np.random.Generator | None = None) -> float:
+    """Horizontal field of view of ``config``'s camera in degrees: its own, or the first draw of
+    ``rng`` (the clip's generator; by default a fresh one from the seed, as ``render_clip`` starts)."""
+    if config.hfov is not None:
+        return config.hfov
+    return float((rng or np.random.default_rng([config.seed, 1])).uniform(55, 70))
+
+
 def render_clip(config: SynthConfig, out: Path | str, overwrite: bool = False, progress: bool = True) -> ResultFolder:
     """Render ``config`` into ``out`` (result format plus ``video.mp4`` and, with
     moving objects, ``masks/`` where black marks moving pixels)."""
@@ -63,8 +71,8 @@ def render_clip(config: SynthConfig, out: Path | str, overwrite: bool = False, p
     t0 = time.perf_counter()
 
     scene = build_scene(config.scene, config.seed, config.moving_objects, config.jerk)
-    rng = np.random.default_rng([config.seed, 1])
-    hfov = config.hfov if config.hfov is not None else float(rng.uniform(55, 70))
+    rng = np.random.default_rng([config.seed, 1])  # the field of view's draw, then the noise's
+    hfov = clip_hfov(config, rng)
     W, H = config.width, config.height
     K = intrinsics_from_fov(W, H, hfov)
     renderer = Renderer(scene)

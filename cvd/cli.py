@@ -140,6 +140,7 @@ def _cmd_process(args) -> int:
 
 
 LOW_TRIANGULATED = 0.3  # warn below this share of triangulated pixels (measured: rendered clips 0.64-0.98)
+STEAL_NOTE = 0.05  # note the hypervisor's share of the CPU time above this (a shared cloud machine)
 
 
 def summary_text(r: dict, out: Path) -> str:
@@ -166,6 +167,9 @@ def summary_text(r: dict, out: Path) -> str:
                      f"disparity {ft['initial']['disparity']:.3f} -> {ft['final']['disparity']:.3f})")
     lines.append("  seconds     " + ", ".join(f"{k} {v:.1f}" for k, v in r["seconds"].items())
                  + f"; peak memory {max(r['peak_rss_mb'].values()):.0f} MB")
+    if r.get("cpu_steal_share", 0) > STEAL_NOTE:
+        lines.append(f"  note        the hypervisor gave {100 * r['cpu_steal_share']:.0f} % of this machine's CPU time to "
+                     "others during the run, so these times are longer than the work needs")
     files = r.get("outputs", {"frames": "frames/", "cameras": "cameras.json"})
     lines.append(f"  results     {out}/: " + ", ".join(files.values()) + ", report.json")
     return "\n".join(lines)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import cv2
 import torch
@@ -42,6 +43,17 @@ def select_device(name: str = "auto", threads: int = 0) -> torch.device:
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     return torch.device(name)
+
+
+def cpu_ticks() -> tuple[int, int] | None:
+    """(stolen, total) CPU ticks of this machine since boot from ``/proc/stat``, or None where
+    there is none. The stolen ticks are those a hypervisor gave to other machines while this one
+    had work: a share of them over a run is how much its wall-clock times are inflated."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return (fields[7], sum(fields)) if len(fields) == 8 else None
 
 
 def native_bf16(device: torch.device) -> bool:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from . import export, finetune, flow, frames, pairs, prior, sfm
 from .cache import STAGES, fingerprint
-from .device import check_device_name, limit_cpu_threads, select_device
+from .device import check_device_name, cpu_ticks, limit_cpu_threads, select_device
 from .errors import CvdError
 from .result import ResultFolder, read_image
 
@@ -157,6 +157,12 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _cpu_seconds() -> float:
+    """User and system CPU time of this process so far, all its threads."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def process(input_path, out, config: ProcessConfig | None = None, stop_after: str | None = None,
             overwrite: bool = False, resume: bool = False, progress: bool = True) -> Result:
     """Run the pipeline on a video file or image folder; results go to ``out``.
@@ -179,19 +185,20 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
     out.mkdir(parents=True, exist_ok=True)
     result.report_path.unlink(missing_ok=True)  # the folder is unfinished until the new report is written
     work = out / "work"
-    times, summaries, peak = {}, {}, {}
+    times, cpu_times, summaries, peak = {}, {}, {}, {}
     last = stop_after or STAGES[-1]
     wanted = lambda stage: STAGES.index(stage) <= STAGES.index(last)
 
     def timed(name, fn):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_seconds()
         value = fn()
         times[name] = round(time.perf_counter() - t0, 3)
+        cpu_times[name] = round(_cpu_seconds() - c0, 3)
         peak[name] = round(_peak_rss_mb(), 1)
         return value
 
     limit_cpu_threads(config.threads)  # OpenCV's pool too, from the first stage on
-    t_start = time.perf_counter()
+    t_start, ticks_start = time.perf_counter(), cpu_ticks()
     fr, key = timed("frames", lambda: frames.run(input_path, work, config.frames, progress))
     summaries["frames"] = {"frames": len(fr.frames), "depth_size": fr.depth_size, "sfm_size": fr.sfm_size}
     if wanted("sfm"):
@@ -221,8 +228,11 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         "status": "complete" if last == STAGES[-1] else "partial", "stopped_after": stop_after,
         "input": str(input_path), "config": asdict(config), "config_hash": settings_hash(config),
         "stages": summaries, "seconds": times, "total_seconds": round(time.perf_counter() - t_start, 3),
-        "peak_rss_mb": peak,
+        "cpu_seconds": cpu_times, "peak_rss_mb": peak,
     }
+    ticks_end = cpu_ticks()
+    if ticks_start and ticks_end and ticks_end[1] > ticks_start[1]:
+        report["cpu_steal_share"] = round((ticks_end[0] - ticks_start[0]) / (ticks_end[1] - ticks_start[1]), 4)
     if last == STAGES[-1]:
         report["outputs"] = {"frames": "frames/", "depth": "depth/", "depth_vis": "depth_vis/", "video": "depth.mp4",
                              "point_cloud": "pointcloud.ply", "cameras": "cameras.json"}

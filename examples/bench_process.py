@@ -11,7 +11,9 @@ is the same in both presets; where a preset's own settings differ, the cache rer
 stages) and their end-to-end time adds the first run's time for the stages they reused, their
 peak memory is then the larger of both runs'. The "prior" row is the prior stage's depth
 (scaled to the SfM units) of the first run. All depth metrics use one scale per sequence.
-Prints a table and writes OUT/results.json (rows of earlier calls for other clips are kept).
+"CPU s" is the CPU time of all the run's threads, "steal" the share of the machine's CPU time
+its hypervisor gave to others during the run (it inflates the wall-clock times, not the CPU
+times). Prints a table and writes OUT/results.json (rows of earlier calls for other clips are kept).
 """
 
 from __future__ import annotations
@@ -68,10 +70,12 @@ def run_clip(scene: str, seed: int, args) -> list[dict]:
             continue
         report = json.loads((out / "report.json").read_text())
         seconds, peak = dict(report["seconds"]), max(report["peak_rss_mb"].values())
+        cpu = dict(report["cpu_seconds"])
         if first is not None:
             base = json.loads((first / "report.json").read_text())
             reused = reused_stages(base["config"], report["config"])
             seconds.update({s: base["seconds"][s] for s in reused})
+            cpu.update({s: base["cpu_seconds"][s] for s in reused})
             if reused:
                 peak = max(peak, max(base["peak_rss_mb"].values()))
         else:
@@ -80,6 +84,7 @@ def run_clip(scene: str, seed: int, args) -> list[dict]:
                          **scores(prior_folder(out, root / "prior"), gt), "seconds": {"prior": seconds["prior"]}})
         row.update(scores(out, gt))
         row.update({"seconds": seconds, "end_to_end_s": sum(seconds.values()), "finetune_s": seconds["finetune"],
+                    "cpu_seconds": cpu, "end_to_end_cpu_s": sum(cpu.values()), "steal_share": report.get("cpu_steal_share"),
                     "peak_rss_mb": peak, "pairs": report["stages"]["finetune"]["pairs"],
                     "working_size": report["stages"]["finetune"]["working_size"]})
         rows.append(row)
@@ -104,7 +109,7 @@ def main():
     earlier = json.loads(results_path.read_text()) if results_path.is_file() else []
     rows = []
     print(f"{'clip':22s} {'preset':8s} {'AbsRel':>7s} {'delta1':>7s} {'consist':>8s} {'finetune s':>10s} "
-          f"{'end-to-end s':>12s} {'peak MB':>8s}")
+          f"{'end-to-end s':>12s} {'peak MB':>8s} {'CPU s':>7s} {'steal':>6s}")
     for spec in args.clips:
         scene, seed = spec.split(":")
         for row in run_clip(scene, int(seed), args):
@@ -112,7 +117,8 @@ def main():
             if row["exit"]:
                 print(f"{row['clip']:22s} {row['preset']:8s} exit {row['exit']}: {row['error']}", flush=True)
                 continue
-            timing = (f"{row['finetune_s']:10.1f} {row['end_to_end_s']:12.1f} {row['peak_rss_mb']:8.0f}"
+            timing = (f"{row['finetune_s']:10.1f} {row['end_to_end_s']:12.1f} {row['peak_rss_mb']:8.0f} "
+                      f"{row['end_to_end_cpu_s']:7.1f} {100 * (row['steal_share'] or 0):5.1f}%"
                       if "finetune_s" in row else f"{'':10s} {'':12s} {'':8s}")
             print(f"{row['clip']:22s} {row['preset']:8s} {row['abs_rel']:7.4f} {row['delta1']:7.3f} "
                   f"{row['consistency']:8.4f} {timing}", flush=True)

@@ -64,7 +64,7 @@ def test_bad_inputs_give_exit_2_without_traceback(tmp_path):
                        words="fx,fy,cx,cy")
 
 
-def test_summary_counts_pairs_and_warns_when_little_can_be_triangulated():
+def test_summary_counts_pairs_and_warns_when_little_can_be_triangulated_or_the_cpu_was_shared():
     from pathlib import Path
 
     from cvd.cli import summary_text
@@ -83,3 +83,6 @@ def test_summary_counts_pairs_and_warns_when_little_can_be_triangulated():
     assert "warm-start loss climbed" not in summary_text(report, Path("out"))
     report["stages"]["finetune"]["history"][0].update(restarts=1, lr_scale=1 / 3)
     assert "best state 1 time(s) and finished at 0.33x" in summary_text(report, Path("out"))
+    assert "hypervisor" not in summary_text(report, Path("out"))
+    report["cpu_steal_share"] = 0.3
+    assert "hypervisor gave 30 % of this machine's CPU time" in summary_text(report, Path("out"))

@@ -47,6 +47,9 @@ def test_outputs_follow_the_format(clip_run):
     gt, result = clip_run
     out = ResultFolder(result.out)
     assert result.report["status"] == "complete" and out.is_complete()
+    seconds, cpu = result.report["seconds"], result.report["cpu_seconds"]
+    assert set(cpu) == set(seconds) and cpu["finetune"] > 0.5 * seconds["finetune"]  # training keeps a core busy
+    assert 0 <= result.report["cpu_steal_share"] < 1
     cams = out.read_cameras()
     assert len(cams.frames) == 16
     for f in cams.frames:
@@ -79,7 +82,8 @@ def test_rerun_reuses_every_stage(clip_run):
     before = record.stat().st_mtime_ns
     again = process(gt.frames_dir, result.out, _fast_config(), resume=True, progress=False)
     assert record.stat().st_mtime_ns == before
-    assert again.report["seconds"]["finetune"] < 1.0 and again.report["status"] == "complete"
+    assert again.report["seconds"]["finetune"] < 1.0 and again.report["cpu_seconds"]["finetune"] < 1.0
+    assert again.report["status"] == "complete"
     with pytest.raises(CvdError, match="already holds a complete result"):
         process(gt.frames_dir, result.out, _fast_config(), progress=False)
 

@@ -14,7 +14,7 @@ vectors fill it in (``fallback``). Stored as ``work/flow/IIIIII_JJJJJJ.npz``
 from __future__ import annotations
 
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import CancelledError, ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -241,9 +241,8 @@ def pair_masks(flow_ij, flow_ji, cam_i, cam_j, cfg: FlowConfig, user_i=None, use
         if ua is not None:
             m &= ua
         if ub is not None:
-            h, w = m.shape
-            gx, gy = _grid(h, w)
-            landed = cv2.remap(ub.astype(np.uint8), gx + f_ab[..., 0], gy + f_ab[..., 1], cv2.INTER_NEAREST,
+            x, y, _ = _landing(f_ab)
+            landed = cv2.remap(ub.astype(np.uint8), x, y, cv2.INTER_NEAREST,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             m &= landed > 0
         masks.append(m)
@@ -288,7 +287,19 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
 
     h, w = size[1], size[0]
 
+    failed = threading.Event()  # set by the first pair that raises: the queued ones then stop at once
+
     def one_pair(pair: tuple[int, int]):
+        """:func:`_flow_of_pair`, unless an earlier pair has failed."""
+        if failed.is_set():
+            raise CancelledError
+        try:
+            return _flow_of_pair(pair)
+        except BaseException:
+            failed.set()
+            raise
+
+    def _flow_of_pair(pair: tuple[int, int]):
         """Flow and masks of one pair, saved; returns its off-line pixels, valid shares and repaired share."""
         i, j = pair
         if not hasattr(per_thread, "estimate"):
@@ -309,7 +320,7 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
     moving = [np.zeros((h, w), bool) for _ in frames]
     fractions, repaired = [], []
     with ThreadPoolExecutor(max_workers=cpu_threads(threads)) as pool:
-        # on Ctrl-C or an error, map's iterator cancels the queued pairs: only the running ones finish
+        # on Ctrl-C map's iterator cancels the queued pairs; on an error in a pair they stop at once too
         results = tqdm(pool.map(one_pair, pairs), total=len(pairs), desc="flow", unit="pair", disable=not progress)
         for (i, j), (off_i, off_j, fraction, share) in zip(pairs, results):
             moving[i] |= off_i

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from cvd.bench import prior_folder, scores
 from cvd.result import ResultFolder
+from cvd.synth.scenes import SCENES
 
 PREPROCESSING = ("frames", "sfm", "pairs", "flow")
 
@@ -104,14 +105,17 @@ def main():
     ap.add_argument("--process-args", default="", help='extra cvd process options, e.g. "--threads 2"')
     ap.add_argument("--reuse", action="store_true", help="score complete runs already in OUT instead of rerunning them")
     args = ap.parse_args()
+    clips = [spec.split(":") for spec in args.clips]
+    for spec, parts in zip(args.clips, clips):
+        if len(parts) != 2 or parts[0] not in SCENES or not parts[1].isdigit():
+            ap.error(f"--clips takes scene:seed with a scene of {', '.join(SCENES)}, e.g. room:501; got {spec!r}")
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "results.json"
     earlier = json.loads(results_path.read_text()) if results_path.is_file() else []
     rows = []
     print(f"{'clip':22s} {'preset':8s} {'AbsRel':>7s} {'delta1':>7s} {'consist':>8s} {'finetune s':>10s} "
           f"{'end-to-end s':>12s} {'peak MB':>8s} {'CPU s':>7s} {'steal':>6s}")
-    for spec in args.clips:
-        scene, seed = spec.split(":")
+    for scene, seed in clips:
         for row in run_clip(scene, int(seed), args):
             rows.append(row)
             if row["exit"]:

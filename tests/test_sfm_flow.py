@@ -81,6 +81,18 @@ def test_the_incremental_mapper_gives_accurate_poses_and_the_same_map_twice(room
     _assert_same_map(*runs)
 
 
+def test_sift_doubles_only_the_images_below_the_size_rule(room_run, tmp_path):
+    gt, result = room_run  # 320x180: SIFT on the images doubled
+    assert result.report["stages"]["sfm"]["sift_first_octave"] == -1
+    cfg = ProcessConfig()
+    cfg.sfm.sift_upsample_below = 320
+    own = process(gt.frames_dir, tmp_path / "out", cfg, stop_after="sfm", progress=False)
+    assert own.report["stages"]["sfm"]["sift_first_octave"] == 0
+    assert own.report["stages"]["sfm"]["points"] < 0.8 * result.report["stages"]["sfm"]["points"]
+    assert own.report["stages"]["sfm"]["registered"] == 24
+    _assert_accurate_poses(gt, own.out)
+
+
 def test_a_rerun_gives_the_same_reconstruction(room_run, tmp_path):
     gt, result = room_run
     again = process(gt.frames_dir, tmp_path / "out", stop_after="sfm", progress=False)
@@ -346,6 +358,10 @@ def test_process_bad_inputs(tmp_path, room_run):
         cfg.sfm.tracks_per_view = -1
         process(gt.frames_dir, tmp_path / "o3", cfg, stop_after="sfm", progress=False)
     assert not (tmp_path / "o3" / "report.json").exists()
+    with pytest.raises(CvdError, match="sift_upsample_below"):
+        cfg = ProcessConfig()
+        cfg.sfm.sift_upsample_below = -1
+        process(gt.frames_dir, tmp_path / "o5", cfg, stop_after="sfm", progress=False)
     with pytest.raises(CvdError, match="sfm.seed"):
         cfg = ProcessConfig()
         cfg.sfm.seed = -2

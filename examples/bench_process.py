@@ -27,7 +27,7 @@ from pathlib import Path
 
 
 from cvd.bench import prior_folder, scores
-from cvd.result import ResultFolder
+from cvd.result import ResultFolder, write_json_atomic
 from cvd.synth.scenes import SCENES
 
 PREPROCESSING = ("frames", "sfm", "pairs", "flow")
@@ -109,9 +109,14 @@ def main():
     for spec, parts in zip(args.clips, clips):
         if len(parts) != 2 or parts[0] not in SCENES or not parts[1].isdigit():
             ap.error(f"--clips takes scene:seed with a scene of {', '.join(SCENES)}, e.g. room:501; got {spec!r}")
-    args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "results.json"
-    earlier = json.loads(results_path.read_text()) if results_path.is_file() else []
+    try:
+        earlier = json.loads(results_path.read_text()) if results_path.is_file() else []
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        ap.error(f"cannot read the earlier results {results_path} ({e}); move it away or pass another --out")
+    if not isinstance(earlier, list) or not all(isinstance(r, dict) and {"clip", "preset"} <= r.keys() for r in earlier):
+        ap.error(f"{results_path} is not a results file of this script; move it away or pass another --out")
+    args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     print(f"{'clip':22s} {'preset':8s} {'AbsRel':>7s} {'delta1':>7s} {'consist':>8s} {'finetune s':>10s} "
           f"{'end-to-end s':>12s} {'peak MB':>8s} {'CPU s':>7s} {'steal':>6s}")
@@ -128,7 +133,7 @@ def main():
                   f"{row['consistency']:8.4f} {timing}", flush=True)
             done = {(r["clip"], r["preset"]) for r in rows}  # earlier calls' rows for other clips stay
             kept = [r for r in earlier if (r["clip"], r["preset"]) not in done]
-            results_path.write_text(json.dumps(kept + rows, indent=1))
+            write_json_atomic(results_path, kept + rows)
 
 
 if __name__ == "__main__":

@@ -72,17 +72,6 @@ MAX_PLAUSIBLE_DISTORTION = 0.05
 # 0.017 %); room 641 took 17.4 s instead of 47.8 s, and orbit 642 7.0 s instead of 8.0 s, with poses
 # as good (see docs/pipeline.md).
 DEFAULT_TRACKS_PER_VIEW = 600
-# COLMAP's SIFT starts on the image doubled in size (first octave -1). On the rendered 640x360
-# clips SIFT on the image itself (first octave 0) found 760-810 instead of 1530-1930 features a
-# frame and SfM took about half the time (street 723: 81 -> 39 s; orbit 722: 41 -> 28 s) with
-# depth as accurate (docs/pipeline.md, session 32); smaller images keep the doubling.
-SIFT_UPSAMPLE_BELOW = 640
-
-
-def sift_first_octave(size: tuple[int, int], upsample_below: int) -> int:
-    """COLMAP's ``first_octave`` for SfM images of ``size`` (W, H): -1 (SIFT on the image doubled)
-    when the long side is below ``upsample_below`` pixels, else 0."""
-    return -1 if max(size) < upsample_below else 0
 
 
 @dataclass
@@ -105,10 +94,9 @@ class SfmConfig:
     frame whose camera centre is more than this many median steps off its neighbours' path is
     treated as unregistered (0: off; see :func:`pose_outliers`); tracks_per_view: the global
     mapper keeps the longest tracks until each frame sees this many (0: all tracks; see
-    DEFAULT_TRACKS_PER_VIEW); sift_upsample_below: SIFT runs on the SfM images doubled in size when
-    their long side is below this many pixels (see SIFT_UPSAMPLE_BELOW; 0: never); seed: random
-    seed of COLMAP's RANSAC and mappers, so that a rerun gives the same reconstruction (-1: a new
-    one each run)."""
+    DEFAULT_TRACKS_PER_VIEW); sift_upsample: SIFT runs on the SfM images doubled in size (COLMAP's
+    default; see _run_colmap); seed: random seed of COLMAP's RANSAC and mappers, so that a rerun
+    gives the same reconstruction (-1: a new one each run)."""
 
     camera_model: str = "auto"
     intrinsics: tuple[float, float, float, float] | None = None
@@ -119,7 +107,7 @@ class SfmConfig:
     fallback_below: float = 0.9
     overlap: int = 20
     max_features: int = 4096
-    sift_upsample_below: int = SIFT_UPSAMPLE_BELOW
+    sift_upsample: bool = True
     mask_dir: Path | None = None
     min_registered: float = 0.5
     max_homography_inliers: float = 0.97
@@ -150,7 +138,6 @@ class SfmConfig:
             ("overlap", self.overlap, self.overlap >= 1, ">= 1"),
             ("exhaustive_max_frames", self.exhaustive_max_frames, self.exhaustive_max_frames >= 0, ">= 0"),
             ("max_features", self.max_features, self.max_features >= 64, ">= 64"),
-            ("sift_upsample_below", self.sift_upsample_below, self.sift_upsample_below >= 0, ">= 0 (0: never)"),
             ("min_registered", self.min_registered, share(self.min_registered), "in (0, 1]"),
             ("fallback_below", self.fallback_below, share(self.fallback_below), "in (0, 1]"),
             ("max_homography_inliers", self.max_homography_inliers, share(self.max_homography_inliers), "in (0, 1]"),
@@ -355,7 +342,11 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads
     extraction.sift.max_num_features = cfg.max_features
-    octave = extraction.sift.first_octave = sift_first_octave(frames.sfm_size, cfg.sift_upsample_below)
+    # COLMAP's first octave -1 doubles the image. Without it (sift_upsample = false) SfM took about
+    # half the time on the rendered 640x360 clips with depth as accurate, but on the real fox
+    # capture GLOMAP then registered some frames wrongly: 19.9 deg mean rotation off the map with
+    # it, and fine-tuning raised the loss (docs/pipeline.md, session 32)
+    extraction.sift.first_octave = -1 if cfg.sift_upsample else 0
     # the images enter the database in frame order first: parallel extraction would number them in
     # the order its threads finish, and the mappers' results depend on that numbering
     pycolmap.Database.open(db).close()  # creates it
@@ -403,8 +394,7 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
                 break
         if n >= enough and plausible:
             break  # see AUTO_CAMERA_MODELS
-    return best, best_mapper, {"sift_first_octave": octave, "mappers_tried": tried,
-                               "homography_inlier_median": homography_fraction}
+    return best, best_mapper, {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
 
 
 def distortion_shift_px(camera) -> float:

@@ -81,13 +81,11 @@ def test_the_incremental_mapper_gives_accurate_poses_and_the_same_map_twice(room
     _assert_same_map(*runs)
 
 
-def test_sift_doubles_only_the_images_below_the_size_rule(room_run, tmp_path):
-    gt, result = room_run  # 320x180: SIFT on the images doubled
-    assert result.report["stages"]["sfm"]["sift_first_octave"] == -1
+def test_sift_on_the_images_themselves_finds_fewer_points_and_still_maps(room_run, tmp_path):
+    gt, result = room_run  # SIFT on the images doubled, the default
     cfg = ProcessConfig()
-    cfg.sfm.sift_upsample_below = 320
+    cfg.sfm.sift_upsample = False
     own = process(gt.frames_dir, tmp_path / "out", cfg, stop_after="sfm", progress=False)
-    assert own.report["stages"]["sfm"]["sift_first_octave"] == 0
     assert own.report["stages"]["sfm"]["points"] < 0.8 * result.report["stages"]["sfm"]["points"]
     assert own.report["stages"]["sfm"]["registered"] == 24
     _assert_accurate_poses(gt, own.out)
@@ -358,10 +356,6 @@ def test_process_bad_inputs(tmp_path, room_run):
         cfg.sfm.tracks_per_view = -1
         process(gt.frames_dir, tmp_path / "o3", cfg, stop_after="sfm", progress=False)
     assert not (tmp_path / "o3" / "report.json").exists()
-    with pytest.raises(CvdError, match="sift_upsample_below"):
-        cfg = ProcessConfig()
-        cfg.sfm.sift_upsample_below = -1
-        process(gt.frames_dir, tmp_path / "o5", cfg, stop_after="sfm", progress=False)
     with pytest.raises(CvdError, match="sfm.seed"):
         cfg = ProcessConfig()
         cfg.sfm.seed = -2

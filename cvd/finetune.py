@@ -79,6 +79,8 @@ class FinetuneConfig:
     its neighbours' at gaps 1, 2, 4 ... up to fuse_max_gap frames, moved into it with the camera
     poses, where they agree with it within fuse_tolerance (relative; :func:`fuse_views`; 0: off),
     and that fuse_rounds times over, each round on the previous round's depth;
+    edge_steepness: sharpening of depth edges when the working-resolution depth is upsampled
+    (:func:`sharpen_depth_edges`; 0: plain bilinear);
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
     precision: number format of the training passes: "auto" (bfloat16 autocast where the
@@ -115,8 +117,9 @@ class FinetuneConfig:
     fill_sigma_color: float = 8.0
     prior_weight: float = 0.1
     fuse_max_gap: int = 16
-    fuse_tolerance: float = 0.1
-    fuse_rounds: int = 3
+    fuse_tolerance: float = 0.15
+    fuse_rounds: int = 4
+    edge_steepness: float = 16.0
     refine_channels: int = 16
     anchor_weight: float = 0.0
     smoothness_weight: float = 0.0
@@ -148,8 +151,11 @@ class FinetuneConfig:
         if self.fuse_max_gap < 0 or not 0 < self.fuse_tolerance < 1 or self.fuse_rounds < 1:
             raise CvdError(f"finetune.fuse_max_gap must be >= 0, fuse_tolerance between 0 and 1 and fuse_rounds "
                            f">= 1, got {self.fuse_max_gap}, {self.fuse_tolerance} and {self.fuse_rounds}",
-                           hint="the defaults are fuse_max_gap = 16 (0 turns the fusion off), fuse_tolerance = 0.1 "
-                                "and fuse_rounds = 3")
+                           hint="the defaults are fuse_max_gap = 16 (0 turns the fusion off), fuse_tolerance = 0.15 "
+                                "and fuse_rounds = 4")
+        if self.edge_steepness < 0:
+            raise CvdError(f"finetune.edge_steepness must be >= 0 (0: plain bilinear upsampling), got "
+                           f"{self.edge_steepness}", hint="the default is 16")
         if self.fill_lambda < 0 or self.fill_sigma_color <= 0:
             raise CvdError(f"finetune.fill_lambda must be >= 0 and fill_sigma_color > 0, got {self.fill_lambda} "
                            f"and {self.fill_sigma_color}", hint="the defaults are fill_lambda = 32 (0 turns the fill "
@@ -500,13 +506,36 @@ def _predict_all(model, clip: ClipTensors, scale: float) -> torch.Tensor:
     return depth
 
 
-def predict_at(model, clip: ClipTensors, scale: float, size: tuple[int, int]) -> torch.Tensor:
-    """(N, H, W) float32 CPU depth of every frame at ``size`` (H, W), bilinearly upsampled from the
-    working resolution, before any view fusion."""
-    depth = _predict_all(model, clip, scale)[:, None]
-    if depth.shape[-2:] != size:
-        depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
-    return depth[:, 0].float().cpu()
+EDGE_WINDOW = 5  # working pixels: the neighbourhood whose extremes an edge pixel is pulled towards
+EDGE_MIN_RATIO = 1.2  # ... where they differ by more than this factor in depth
+
+
+def sharpen_depth_edges(depth: torch.Tensor, size: tuple[int, int], steepness: float) -> torch.Tensor:
+    """(N, H, W) depth at ``size`` from (N, h, w) depth, upsampled with its soft edges made steep.
+
+    Where the ``EDGE_WINDOW`` neighbourhood of a pixel spans more than ``EDGE_MIN_RATIO`` in depth,
+    its log depth v, at t = (v - lo) / (hi - lo) between the neighbourhood's extremes, becomes
+    lo + sigmoid(steepness (t - 1/2)) (hi - lo), all upsampled bilinearly in log depth: a ramp (t = 1/2 with a
+    centred window) stays, a blurred step becomes a steep one, so fewer pixels float between
+    surfaces. ``steepness`` 0: plain bilinear upsampling of the depth.
+    """
+    up = lambda x: F.interpolate(x, size=size, mode="bilinear", align_corners=False) if x.shape[-2:] != size else x
+    if steepness == 0:
+        return up(depth[:, None].float())[:, 0]
+    log_depth = depth[:, None].float().log()
+    v = up(log_depth)
+    hi = up(F.max_pool2d(log_depth, EDGE_WINDOW, 1, EDGE_WINDOW // 2))
+    lo = up(-F.max_pool2d(-log_depth, EDGE_WINDOW, 1, EDGE_WINDOW // 2))
+    span = hi - lo
+    t = ((v - lo) / span.clamp_min(1e-6)).clamp(0, 1)
+    steep = lo + torch.sigmoid(steepness * (t - 0.5)) * span
+    return torch.where(span > math.log(EDGE_MIN_RATIO), steep, v)[:, 0].exp()
+
+
+def predict_at(model, clip: ClipTensors, scale: float, size: tuple[int, int], edge_steepness: float) -> torch.Tensor:
+    """(N, H, W) float32 CPU depth of every frame at ``size`` (H, W), upsampled from the working
+    resolution (:func:`sharpen_depth_edges`), before any view fusion."""
+    return sharpen_depth_edges(_predict_all(model, clip, scale).float().cpu(), size, edge_steepness)
 
 
 def _evaluate(model, clip: ClipTensors, scale: float, cfg: FinetuneConfig) -> dict:
@@ -758,7 +787,7 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     final = _evaluate(model, clip, scale, cfg)
     history.append({"phase": "final", "losses": final})
 
-    depth, fused_views = predict_at(model, clip, scale, (rec.cameras.height, rec.cameras.width)), None
+    depth, fused_views = predict_at(model, clip, scale, (rec.cameras.height, rec.cameras.width), cfg.edge_steepness), None
     if cfg.fuse_max_gap > 0:
         cams = rec.cameras
         depth, fused_views = fuse_views(depth, torch.from_numpy(cams.intrinsics()).float(),

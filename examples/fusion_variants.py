@@ -59,10 +59,11 @@ def main() -> None:
     work, config = run / "work", json.loads((run / "report.json").read_text())["config"]
     prior = PriorDepth.load(work / "prior")
     rec = Reconstruction.load(work / "sfm")
-    clip = ClipTensors(rec, FlowStore(work / "flow"), prior, FinetuneConfig(**config["finetune"]), "cpu")
+    cfg = FinetuneConfig(**config["finetune"])
+    clip = ClipTensors(rec, FlowStore(work / "flow"), prior, cfg, "cpu")
     model = build_prior(config["prior"]["name"])
     load_into(model, work / "finetune" / "weights.safetensors")
-    depth = predict_at(model, clip, prior.scale, (rec.cameras.height, rec.cameras.width))
+    depth = predict_at(model, clip, prior.scale, (rec.cameras.height, rec.cameras.width), cfg.edge_steepness)
     print(line("unfused", run, gt, depth))
     K, poses = torch.from_numpy(rec.cameras.intrinsics()).float(), torch.from_numpy(rec.cameras.poses()).float()
     for rounds, gap, tol in args.variants:

@@ -1,15 +1,18 @@
 """Pieces of the fine-tuning stage: the prior's disparity fit, the far-field bound, the warm-start schedule."""
 
+import math
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
 from cvd.finetune import (FinetuneConfig, LossSpikeGuard, epoch_pair_ids, far_field_bound, fit_inverse_depth, fuse_views,
-                          guided_fill, network_depth, pose_flow_residual, triangulated_targets, warm_start_lr)
+                          guided_fill, network_depth, pose_flow_residual, sharpen_depth_edges, triangulated_targets,
+                          warm_start_lr)
 from cvd.geometry import depth_seen_from_other_view, relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
 from cvd.pairs import hierarchical_pairs
@@ -50,9 +53,9 @@ def test_guided_fill_gives_untrusted_pixels_the_depth_of_their_colour():
 
 @pytest.mark.parametrize("bad", [{"fill_lambda": -1.0}, {"fill_sigma_color": 0.0}, {"refine_channels": -1},
                                  {"fuse_max_gap": -1}, {"fuse_tolerance": 0.0}, {"fuse_rounds": 0}, {"anchor_weight": -0.5},
-                                 {"prior_weight": -1.0}])
+                                 {"prior_weight": -1.0}, {"edge_steepness": -1.0}])
 def test_fill_refiner_fusion_and_weight_settings_are_checked(bad):
-    with pytest.raises(CvdError, match="fill_|refine_channels|fuse_|_weight"):
+    with pytest.raises(CvdError, match="fill_|refine_channels|fuse_|_weight|edge_steepness"):
         FinetuneConfig(**bad).validate()
 
 
@@ -134,6 +137,25 @@ def street_gt(tmp_path_factory):
     view = SimpleNamespace(pairs=pairs, poses=poses, K=K, flows=torch.stack(flows), masks=torch.stack(masks),
                            prior=torch.ones_like(depth), flow_scale=1.0)
     return view, depth
+
+
+def test_edge_sharpening_makes_a_blurred_step_steep_and_leaves_a_ramp():
+    """A near box edge blurred over 3 working pixels (1 m to 3 m): upsampled 3x, plain bilinear
+    leaves a band of pixels between the surfaces; sharpened, the band is narrower and the plateaus
+    stay. A ramp of depth over the same span stays what bilinear gives."""
+    x = torch.arange(40, dtype=torch.float32)
+    step = torch.exp(math.log(3.0) * ((x - 18) / 3).clamp(0, 1))[None, None].expand(1, 10, 40)
+    size = (30, 120)
+    plain = sharpen_depth_edges(step, size, 0.0)
+    assert torch.allclose(plain, F.interpolate(step[:, None], size=size, mode="bilinear", align_corners=False)[:, 0])
+    sharp = sharpen_depth_edges(step, size, 16.0)
+    between = lambda d: ((d > 1.1) & (d < 2.7)).sum().item()
+    assert between(sharp) < 0.5 * between(plain)
+    assert torch.allclose(sharp[:, :, :45], plain[:, :, :45]) and torch.allclose(sharp[:, :, -45:], plain[:, :, -45:])
+    ramp = torch.exp(0.05 * x)[None, None].expand(1, 10, 40)  # 1.22x over the 5-pixel window
+    inner = (slice(None), slice(None), slice(9, -9))  # the window is cut at the border
+    steep_ramp, plain_ramp = sharpen_depth_edges(ramp, size, 16.0), sharpen_depth_edges(ramp, size, 0.0)
+    assert ((steep_ramp - plain_ramp).abs() / plain_ramp)[inner].max() < 2e-3
 
 
 def test_view_fusion_averages_out_noise_and_keeps_what_disagrees(street_gt):

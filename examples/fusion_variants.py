@@ -1,10 +1,12 @@
 """View fusion settings scored on one fine-tuned run, without fine-tuning again.
 
     python examples/fusion_variants.py runs/s18/orbit_692_60f 1:8 3:16 3:16:0.05
+    python examples/fusion_variants.py runs/s33_accept/orbit_742_60f 3:16 4:16:0.15 --edge-steepness 0 16
 
 Reads a `cvd bench` / `examples/bench_process.py` clip folder (its `default/work` stages and
 `gt/`), predicts every frame's depth again with the fine-tuned weights in
-`default/work/finetune` (and the run's own fine-tuning settings), before any fusion, and scores it unfused and fused with each
+`default/work/finetune` (and the run's own fine-tuning settings, or each `--edge-steepness`
+given), before any fusion, and scores it unfused and fused with each
 ROUNDS:MAX_GAP[:TOLERANCE] variant (:func:`cvd.finetune.fuse_views`; tolerance 0.1 unless
 given) against the ground truth: AbsRel and δ1 with one scale per sequence, the consistency
 error overall and per gap (1 / 4 / 16, as `cvd eval`), the same error at gaps 3 / 24 / 32, which
@@ -52,25 +54,32 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("clip", type=Path, help="a clip folder of a benchmark run (holds default/ and gt/)")
     parser.add_argument("variants", nargs="+", type=variant, help="ROUNDS:MAX_GAP[:TOLERANCE]")
+    parser.add_argument("--edge-steepness", type=float, nargs="+", metavar="K",
+                        help="upsample with each of these finetune.edge_steepness values in turn (0: plain "
+                             "bilinear); default: the run's own setting")
     args = parser.parse_args()
+    if args.edge_steepness and min(args.edge_steepness) < 0:
+        parser.error("--edge-steepness values must be >= 0")
     run, gt = args.clip / "default", args.clip / "gt"
     if not (run / "work" / "finetune" / "weights.safetensors").is_file() or not (run / "report.json").is_file():
         parser.error(f"{run} is not a finished run with fine-tuned weights (work/finetune/weights.safetensors)")
     work, config = run / "work", json.loads((run / "report.json").read_text())["config"]
     prior = PriorDepth.load(work / "prior")
     rec = Reconstruction.load(work / "sfm")
-    cfg = FinetuneConfig(**config["finetune"])
+    cfg = FinetuneConfig(**{"edge_steepness": 0.0, **config["finetune"]})  # runs before the option: bilinear
     clip = ClipTensors(rec, FlowStore(work / "flow"), prior, cfg, "cpu")
     model = build_prior(config["prior"]["name"])
     load_into(model, work / "finetune" / "weights.safetensors")
-    depth = predict_at(model, clip, prior.scale, (rec.cameras.height, rec.cameras.width), cfg.edge_steepness)
-    print(line("unfused", run, gt, depth))
     K, poses = torch.from_numpy(rec.cameras.intrinsics()).float(), torch.from_numpy(rec.cameras.poses()).float()
-    for rounds, gap, tol in args.variants:
-        t0 = time.perf_counter()
-        fused, views = fuse_views(depth, K, poses, gap, tol, rounds)
-        seconds = time.perf_counter() - t0
-        print(line(f"{rounds} x gaps 1-{gap}, {tol:g}", run, gt, fused) + f"  views {views:.1f}, {seconds:.1f} s")
+    for steepness in args.edge_steepness or [cfg.edge_steepness]:
+        depth = predict_at(model, clip, prior.scale, (rec.cameras.height, rec.cameras.width), steepness)
+        print(f"edge steepness {steepness:g}")
+        print(line("unfused", run, gt, depth))
+        for rounds, gap, tol in args.variants:
+            t0 = time.perf_counter()
+            fused, views = fuse_views(depth, K, poses, gap, tol, rounds)
+            seconds = time.perf_counter() - t0
+            print(line(f"{rounds} x gaps 1-{gap}, {tol:g}", run, gt, fused) + f"  views {views:.1f}, {seconds:.1f} s")
 
 
 if __name__ == "__main__":

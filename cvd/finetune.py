@@ -515,9 +515,9 @@ def sharpen_depth_edges(depth: torch.Tensor, size: tuple[int, int], steepness: f
 
     Where the ``EDGE_WINDOW`` neighbourhood of a pixel spans more than ``EDGE_MIN_RATIO`` in depth,
     its log depth v, at t = (v - lo) / (hi - lo) between the neighbourhood's extremes, becomes
-    lo + sigmoid(steepness (t - 1/2)) (hi - lo), all upsampled bilinearly in log depth: a ramp (t = 1/2 with a
-    centred window) stays, a blurred step becomes a steep one, so fewer pixels float between
-    surfaces. ``steepness`` 0: plain bilinear upsampling of the depth.
+    lo + sigmoid(steepness (t - 1/2)) (hi - lo), with v, lo and hi upsampled bilinearly in log
+    depth: a ramp (t = 1/2 with a centred window) stays, a blurred step becomes a steep one, so
+    fewer pixels float between surfaces. ``steepness`` 0: plain bilinear upsampling of the depth.
     """
     up = lambda x: F.interpolate(x, size=size, mode="bilinear", align_corners=False) if x.shape[-2:] != size else x
     if steepness == 0:

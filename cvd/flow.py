@@ -52,7 +52,13 @@ class FlowConfig:
     at least ``fallback_min_area`` of the frame (a near object with repetitive
     texture, not a thin occlusion strip), DeepFlow is run on the pair at half
     resolution and its vectors replace the failed ones where they pass a
-    stricter check themselves (off when method is "deepflow" already)."""
+    stricter check themselves (off when method is "deepflow" already);
+    photometric_max / photometric_rel: a vector is also dropped where the 5x5 mean grey-level
+    difference (0-255) between its pixel and where it lands reaches photometric_max or
+    photometric_rel times that difference's median over the pair direction's vectors that pass
+    the forward-backward check, whichever is larger (:func:`photometric_mask`; at a depth edge
+    the flow of the nearer surface spills onto the farther one, agrees with itself both ways and
+    lands on other texture; 0: off)."""
 
     method: str = "dis"
     dis_preset: str = "medium"
@@ -63,6 +69,8 @@ class FlowConfig:
     epipolar_px: float = 2.0
     use_masks: bool = True
     moving_per_frame: bool = True
+    photometric_max: float = 8.0
+    photometric_rel: float = 2.0
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
@@ -75,6 +83,8 @@ class FlowConfig:
         check_settings("flow", [("fb_abs_px", self.fb_abs_px, self.fb_abs_px > 0, "> 0"),
                                 ("fb_rel", self.fb_rel, self.fb_rel >= 0, ">= 0"),
                                 ("epipolar_px", self.epipolar_px, self.epipolar_px > 0, "> 0"),
+                                ("photometric_max", self.photometric_max, self.photometric_max >= 0, ">= 0"),
+                                ("photometric_rel", self.photometric_rel, self.photometric_rel >= 0, ">= 0"),
                                 ("fallback_min_area", self.fallback_min_area, 0 < self.fallback_min_area <= 1,
                                  "in (0, 1]")])
 
@@ -153,6 +163,16 @@ def photometric_error(img_i: np.ndarray, img_j: np.ndarray, f_ij: np.ndarray) ->
     return cv2.blur(np.abs(img_i.astype(np.float32) - warped), (5, 5))
 
 
+def photometric_mask(img_i: np.ndarray, img_j: np.ndarray, f_ij: np.ndarray, valid: np.ndarray,
+                     max_error: float, rel: float) -> np.ndarray:
+    """(H, W) mask of vectors whose :func:`photometric_error` is below ``max_error``, or below
+    ``rel`` times its median over the ``valid`` vectors where that is larger (noise and exposure
+    changes raise the whole frame's error, not one region's)."""
+    error = photometric_error(img_i, img_j, f_ij)
+    limit = max(max_error, rel * float(np.median(error[valid]))) if valid.any() else max_error
+    return error < limit
+
+
 def repair_flow(img_i, img_j, f_ij, f_ji, cfg: FlowConfig, deepflow):
     """Replace the main method's vectors in its large failed regions by DeepFlow's
     where DeepFlow's pass the forward-backward check (bound ``FALLBACK_FB_PX``) and
@@ -228,13 +248,16 @@ def _user_masks(rec: Reconstruction, size: tuple[int, int]) -> list[np.ndarray |
     return out
 
 
-def pair_masks(flow_ij, flow_ji, cam_i, cam_j, cfg: FlowConfig, user_i=None, user_j=None):
-    """Validity masks of both directions of one pair, and for each direction the
-    pixels whose flow is self-consistent but off its epipolar line (likely moving)."""
+def pair_masks(flow_ij, flow_ji, grey_i, grey_j, cam_i, cam_j, cfg: FlowConfig, user_i=None, user_j=None):
+    """Validity masks of both directions of one pair (uint8 grey frames), and for each direction
+    the pixels whose flow is self-consistent and matches the images but is off its epipolar line
+    (likely moving)."""
     masks, off_line = [], []
-    for f_ab, f_ba, ca, cb, ua, ub in ((flow_ij, flow_ji, cam_i, cam_j, user_i, user_j),
-                                       (flow_ji, flow_ij, cam_j, cam_i, user_j, user_i)):
+    for f_ab, f_ba, ga, gb, ca, cb, ua, ub in ((flow_ij, flow_ji, grey_i, grey_j, cam_i, cam_j, user_i, user_j),
+                                               (flow_ji, flow_ij, grey_j, grey_i, cam_j, cam_i, user_j, user_i)):
         m = forward_backward_mask(f_ab, f_ba, cfg.fb_abs_px, cfg.fb_rel)
+        if cfg.photometric_max > 0:
+            m &= photometric_mask(ga, gb, f_ab, m, cfg.photometric_max, cfg.photometric_rel)
         d = epipolar_distance(f_ab, ca.K, cb.K, cb.cam_from_world @ np.linalg.inv(ca.cam_from_world))
         off = np.zeros_like(m) if d is None else m & (d >= cfg.epipolar_px)
         m &= ~off
@@ -312,7 +335,8 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
         if per_thread.deepflow is not None and j - i <= FALLBACK_MAX_GAP:
             f_ij, f_ji, rep_ij, rep_ji = repair_flow(grey(i), grey(j), f_ij, f_ji, cfg, per_thread.deepflow)
             share = (rep_ij.mean() + rep_ji.mean()) / 2
-        (m_ij, m_ji), (off_ij, off_ji) = pair_masks(f_ij, f_ji, frames[i], frames[j], cfg, user[i], user[j])
+        (m_ij, m_ji), (off_ij, off_ji) = pair_masks(f_ij, f_ji, grey(i), grey(j), frames[i], frames[j], cfg,
+                                                  user[i], user[j])
         _save_pair(root, i, j, f_ij, f_ji, m_ij, m_ji)
         # a fallback vector off its line drops itself, not its pixel everywhere
         return off_ij & ~rep_ij, off_ji & ~rep_ji, (float(m_ij.mean()), float(m_ji.mean())), share

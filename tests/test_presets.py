@@ -83,6 +83,7 @@ def test_docs_presets_lists_every_key():
     ("flow.dis_preset='slow'", "unknown DIS preset"),
     ("flow.fallback='raft'", "unknown flow fallback"),
     ("flow.fallback_min_area=0", "flow.fallback_min_area must be in"),
+    ("flow.photometric_max=-1", "flow.photometric_max must be >= 0"),
     ("prior.name='resnet'", "unknown prior"),
     ("prior.weights='missing.safetensors'", "weights file not found"),
     ("finetune.fuse_rounds=0", "fuse_rounds"),

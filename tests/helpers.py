@@ -84,3 +84,20 @@ def adam_losses(params, loss_fn, steps: int, lr: float = 1e-3) -> list[float]:
         opt.step()
         losses.append(loss.item())
     return losses
+
+
+def rendered_pair_with_true_flow(scene_name: str, seed: int, frames: tuple[int, int], size=(384, 216)):
+    """Two frames of a 60-frame rendered clip as uint8 grey images, frame a's depth, the flow that
+    the true depth and poses give from a to b and where it is visible in b, all (H, W) numpy."""
+    from cvd import geometry
+    from cvd.synth.clip import SynthConfig, clip_hfov
+
+    scene = build_scene(scene_name, seed)
+    K = intrinsics_from_fov(*size, clip_hfov(SynthConfig(scene=scene_name, seed=seed)))
+    renderer = Renderer(scene)
+    views = [renderer.render(K, scene.path.cam_from_world(k / 59), *size, k / 59) for k in frames]
+    grey = [cv2.cvtColor(np.round(v.rgb * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY) for v in views]
+    t = lambda x: torch.from_numpy(np.asarray(x, np.float64))[None]
+    truth, _, visible = geometry.rigid_flow(t(views[0].depth), t(views[1].depth), t(K), t(K), geometry.relative_pose(
+        *(t(scene.path.cam_from_world(k / 59)) for k in frames)))
+    return grey[0], grey[1], views[0].depth, truth[0].numpy(), visible[0].numpy()

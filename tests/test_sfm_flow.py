@@ -15,7 +15,7 @@ from cvd.synth import SynthConfig, render_clip
 from cvd.synth.camera import distort_radial
 from cvd.synth.scenes import Scene, SceneObject, quad
 from cvd.synth.textures import make_texture, mip_pyramid
-from tests.helpers import render_rotation_only
+from tests.helpers import render_rotation_only, rendered_pair_with_true_flow
 
 
 @pytest.fixture(scope="module")
@@ -204,29 +204,13 @@ def test_photometric_check_drops_flow_spilled_over_depth_edges():
     """Frames 28 and 32 of orbit 752 at the pipeline's 384x216: at the objects' outlines DIS carries
     their flow onto the background, where it passes the forward-backward check but lands on other
     texture; the photometric check drops most of it and keeps the right vectors."""
-    import torch
-
-    from cvd import geometry
     from cvd.flow import FlowConfig, _estimator, forward_backward_mask, photometric_mask
-    from cvd.synth.camera import intrinsics_from_fov
-    from cvd.synth.clip import SynthConfig, clip_hfov
-    from cvd.synth.render import Renderer
-    from cvd.synth.scenes import build_scene
 
-    scene = build_scene("orbit", 752)
-    K = intrinsics_from_fov(384, 216, clip_hfov(SynthConfig(scene="orbit", seed=752)))
-    renderer = Renderer(scene)
-    views = [renderer.render(K, scene.path.cam_from_world(k / 59), 384, 216, k / 59) for k in (28, 32)]
-    grey = [cv2.cvtColor(np.round(v.rgb * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY) for v in views]
-    t = lambda x: torch.from_numpy(np.asarray(x, np.float64))[None]
-    truth, _, visible = geometry.rigid_flow(t(views[0].depth), t(views[1].depth), t(K), t(K), geometry.relative_pose(
-        t(scene.path.cam_from_world(28 / 59)), t(scene.path.cam_from_world(32 / 59))))
-    truth, visible = truth[0].numpy(), visible[0].numpy()
-
+    grey_i, grey_j, _, truth, visible = rendered_pair_with_true_flow("orbit", 752, (28, 32))
     cfg = FlowConfig()
-    f_ij, f_ji = (_estimator(cfg)(a, b) for a, b in ((grey[0], grey[1]), (grey[1], grey[0])))
+    f_ij, f_ji = _estimator(cfg)(grey_i, grey_j), _estimator(cfg)(grey_j, grey_i)
     both_ways = forward_backward_mask(f_ij, f_ji, cfg.fb_abs_px, cfg.fb_rel)
-    kept = both_ways & photometric_mask(grey[0], grey[1], f_ij, both_ways, cfg.photometric_max, cfg.photometric_rel)
+    kept = both_ways & photometric_mask(grey_i, grey_j, f_ij, both_ways, cfg.photometric_max, cfg.photometric_rel)
     err = np.linalg.norm(f_ij - truth, axis=-1)
     wrong, right = visible & (err > 2), visible & (err < 1)
     assert (both_ways & wrong).mean() > 0.05  # the check has work to do (0.109 of the frame)
@@ -234,37 +218,22 @@ def test_photometric_check_drops_flow_spilled_over_depth_edges():
     assert (kept & ~visible).mean() < 0.4 * (both_ways & ~visible).mean()  # occluded: 0.066 -> 0.006
     assert (kept & right).mean() > 0.95 * (both_ways & right).mean()  # 0.433 -> 0.422
     assert not (kept & ~both_ways).any()
-    assert photometric_mask(grey[0], grey[0], np.zeros_like(f_ij), both_ways, 1.0, 0.0).all()  # a still frame passes
+    assert photometric_mask(grey_i, grey_i, np.zeros_like(f_ij), both_ways, 1.0, 0.0).all()  # a still frame passes
 
 
 def test_deepflow_fills_in_where_dis_fails_on_a_near_striped_box():
     """Frames 50 and 51 of street 713 (the acceptance clip) at the pipeline's 384x216: a striped box
     passes under 2.5 m, DIS's flow on it fails the forward-backward check, DeepFlow's is right."""
-    import torch
-
-    from cvd import geometry
     from cvd.flow import FlowConfig, _estimator, forward_backward_mask, repair_flow
-    from cvd.synth.camera import intrinsics_from_fov
-    from cvd.synth.clip import SynthConfig, clip_hfov
-    from cvd.synth.render import Renderer
-    from cvd.synth.scenes import build_scene
 
-    scene = build_scene("street", 713)
-    K = intrinsics_from_fov(384, 216, clip_hfov(SynthConfig(scene="street", seed=713)))
-    renderer = Renderer(scene)
-    views = [renderer.render(K, scene.path.cam_from_world(k / 59), 384, 216, k / 59) for k in (50, 51)]
-    grey = [cv2.cvtColor(np.round(v.rgb * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY) for v in views]
-    t = lambda x: torch.from_numpy(np.asarray(x, np.float64))[None]
-    truth, _, visible = geometry.rigid_flow(t(views[0].depth), t(views[1].depth), t(K), t(K), geometry.relative_pose(
-        t(scene.path.cam_from_world(50 / 59)), t(scene.path.cam_from_world(51 / 59))))
-    truth, visible = truth[0].numpy(), visible[0].numpy()
-    box = visible & (views[0].depth > 0) & (views[0].depth < 2.5)
+    grey_i, grey_j, depth, truth, visible = rendered_pair_with_true_flow("street", 713, (50, 51))
+    box = visible & (depth > 0) & (depth < 2.5)
     assert box.mean() > 0.05
 
     cfg = FlowConfig()
-    f_ij, f_ji = (_estimator(cfg)(a, b) for a, b in ((grey[0], grey[1]), (grey[1], grey[0])))
+    f_ij, f_ji = _estimator(cfg)(grey_i, grey_j), _estimator(cfg)(grey_j, grey_i)
     deepflow = _estimator(FlowConfig(method="deepflow"))
-    r_ij, r_ji, replaced_i, _ = repair_flow(grey[0], grey[1], f_ij, f_ji, cfg, deepflow)
+    r_ij, r_ji, replaced_i, _ = repair_flow(grey_i, grey_j, f_ij, f_ji, cfg, deepflow)
 
     def right_and_wrong(f, r):
         kept, err = forward_backward_mask(f, r, cfg.fb_abs_px, cfg.fb_rel), np.linalg.norm(f - truth, axis=-1)

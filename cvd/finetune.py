@@ -37,8 +37,8 @@ from .cache import StageDir, fingerprint
 from .device import PRECISIONS, autocast_dtype
 from .errors import EXIT_RECONSTRUCTION, CvdError
 from .flow import FlowStore
-from .geometry import (depth_seen_from_other_view, inverse_depth_normal_terms, pixel_grid, relative_pose,
-                       rescale_intrinsics, sample, transform_points, triangulate_flow, unproject_pixels)
+from .geometry import (depth_seen_from_other_view, in_image, inverse_depth_normal_terms, pixel_grid, relative_pose,
+                       reproject, rescale_intrinsics, sample, transform_points, triangulate_flow, unproject_pixels)
 from .losses import edge_aware_smoothness, geometric_pair_losses
 from .models.base import MAX_DISP, MIN_DISP, disparity_to_depth, freeze_batch_norm
 from .models.weights import save_weights
@@ -81,6 +81,9 @@ class FinetuneConfig:
     and that fuse_rounds times over, each round on the previous round's depth;
     edge_steepness: sharpening of depth edges when the working-resolution depth is upsampled
     (:func:`sharpen_depth_edges`; 0: plain bilinear);
+    edge_pick_gap / edge_pick_margin: after that, each depth-edge pixel takes its nearer or farther
+    neighbourhood's depth where that explains the colours of the frames 1, 2, 4 ... up to
+    edge_pick_gap before and after it better by this margin (:func:`pick_edge_depths`; 0: off);
     anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
     smoothness_weight: edge-aware smoothness of disparity (0: off);
     precision: number format of the training passes: "auto" (bfloat16 autocast where the
@@ -120,6 +123,8 @@ class FinetuneConfig:
     fuse_tolerance: float = 0.15
     fuse_rounds: int = 4
     edge_steepness: float = 16.0
+    edge_pick_gap: int = 4
+    edge_pick_margin: float = 0.2
     refine_channels: int = 16
     anchor_weight: float = 0.0
     smoothness_weight: float = 0.0
@@ -156,6 +161,10 @@ class FinetuneConfig:
         if self.edge_steepness < 0:
             raise CvdError(f"finetune.edge_steepness must be >= 0 (0: plain bilinear upsampling), got "
                            f"{self.edge_steepness}", hint="the default is 16")
+        if self.edge_pick_gap < 0 or not 0 <= self.edge_pick_margin < 1:
+            raise CvdError(f"finetune.edge_pick_gap must be >= 0 (0: off) and edge_pick_margin in [0, 1), got "
+                           f"{self.edge_pick_gap} and {self.edge_pick_margin}",
+                           hint="the defaults are edge_pick_gap = 4 and edge_pick_margin = 0.2")
         if self.fill_lambda < 0 or self.fill_sigma_color <= 0:
             raise CvdError(f"finetune.fill_lambda must be >= 0 and fill_sigma_color > 0, got {self.fill_lambda} "
                            f"and {self.fill_sigma_color}", hint="the defaults are fill_lambda = 32 (0 turns the fill "
@@ -185,6 +194,13 @@ class FinetuneResult:
         return cls(np.load(root / "depth.npy"), summary)
 
 
+def frame_images(rec: Reconstruction, size: tuple[int, int]) -> torch.Tensor:
+    """(N, 3, H, W) uint8 RGB frames of the reconstruction at ``size`` (W, H)."""
+    imgs = [read_image(rec.image_path(f.name)) for f in rec.cameras.frames]
+    imgs = [im if im.shape[1::-1] == tuple(size) else cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in imgs]
+    return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2)
+
+
 class ClipTensors:
     """Everything fine-tuning reads, at working resolution, as tensors on ``device``."""
 
@@ -194,9 +210,7 @@ class ClipTensors:
         self.size = (max(8, round(W0 * cfg.resolution)), max(8, round(H0 * cfg.resolution)))
         W, H = self.size
         self.device = device
-        imgs = [cv2.resize(read_image(rec.image_path(f.name)), self.size, interpolation=cv2.INTER_AREA)
-                for f in cams.frames]
-        self.images = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float().div(255).to(device)
+        self.images = frame_images(rec, self.size).float().div(255).to(device)
         self.K = torch.tensor(np.stack([rescale_intrinsics(f.K, (W0, H0), self.size) for f in cams.frames]),
                               dtype=torch.float32, device=device)
         self.poses = torch.tensor(cams.poses(), dtype=torch.float32, device=device)
@@ -519,23 +533,85 @@ def sharpen_depth_edges(depth: torch.Tensor, size: tuple[int, int], steepness: f
     depth: a ramp (t = 1/2 with a centred window) stays, a blurred step becomes a steep one, so
     fewer pixels float between surfaces. ``steepness`` 0: plain bilinear upsampling of the depth.
     """
-    up = lambda x: F.interpolate(x, size=size, mode="bilinear", align_corners=False) if x.shape[-2:] != size else x
     if steepness == 0:
-        return up(depth[:, None].float())[:, 0]
-    log_depth = depth[:, None].float().log()
-    v = up(log_depth)
-    hi = up(F.max_pool2d(log_depth, EDGE_WINDOW, 1, EDGE_WINDOW // 2))
-    lo = up(-F.max_pool2d(-log_depth, EDGE_WINDOW, 1, EDGE_WINDOW // 2))
+        return _upsample(depth[:, None].float(), size)[:, 0]
+    v = _upsample(depth[:, None].float().log(), size)
+    lo, hi = (x[:, None].log() for x in depth_edge_extremes(depth, size))
     span = hi - lo
     t = ((v - lo) / span.clamp_min(1e-6)).clamp(0, 1)
     steep = lo + torch.sigmoid(steepness * (t - 0.5)) * span
     return torch.where(span > math.log(EDGE_MIN_RATIO), steep, v)[:, 0].exp()
 
 
-def predict_at(model, clip: ClipTensors, scale: float, size: tuple[int, int], edge_steepness: float) -> torch.Tensor:
+def _upsample(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False) if x.shape[-2:] != size else x
+
+
+def depth_edge_extremes(depth: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The nearest and farthest depth of each pixel's ``EDGE_WINDOW`` neighbourhood in the (N, h, w)
+    depth, upsampled to ``size`` bilinearly in log depth: two (N, H, W) maps."""
+    log_depth = depth[:, None].float().log()
+    far = _upsample(F.max_pool2d(log_depth, EDGE_WINDOW, 1, EDGE_WINDOW // 2), size)
+    near = _upsample(-F.max_pool2d(-log_depth, EDGE_WINDOW, 1, EDGE_WINDOW // 2), size)
+    return near[:, 0].exp(), far[:, 0].exp()
+
+
+EDGE_PICK_WINDOW = 3  # pixels: the colour difference of a candidate depth is averaged over this window
+
+
+def pick_edge_depths(depth: torch.Tensor, near: torch.Tensor, far: torch.Tensor, images: torch.Tensor,
+                     K: torch.Tensor, cam_from_world: torch.Tensor, max_gap: int, margin: float) -> tuple[torch.Tensor, float]:
+    """(N, H, W) depth whose depth-edge pixels take their ``near`` or ``far`` depth (N, H, W each;
+    :func:`depth_edge_extremes`, an edge where they differ by more than ``EDGE_MIN_RATIO``)
+    wherever that explains the frames better.
+
+    A candidate's cost in frame i is the colour difference between each pixel and where the
+    candidate depth puts it in the frames i -/+ 1, 2, 4 ... ``max_gap`` (``images``: (N, 3, H, W);
+    K: (N, 3, 3), cam_from_world: (N, 4, 4)), averaged over an ``EDGE_PICK_WINDOW`` window and over
+    the views on each side; the side with the lower cost counts, since the background beside an
+    object is hidden from the views on one side. A candidate replaces the depth where its cost is
+    under (1 - ``margin``) times the depth's own; the choices are then smoothed by a 3x3 majority.
+    Also returns the share of pixels changed."""
+    N, H, W = depth.shape
+    gaps = [2**k for k in range(max_gap.bit_length())]
+    window = lambda x, pad: F.avg_pool2d(x[:, None], EDGE_PICK_WINDOW, 1, EDGE_PICK_WINDOW // 2,
+                                         count_include_pad=pad)[:, 0]
+    out, changed = depth.clone(), 0
+    for i in range(N):
+        edge = far[i] > EDGE_MIN_RATIO * near[i]
+        if not edge.any():
+            continue
+        candidates = torch.stack([depth[i], torch.where(edge, near[i], depth[i]), torch.where(edge, far[i], depth[i])])
+        cost = torch.full_like(candidates, math.inf)
+        for side in (-1, 1):
+            views = [i + side * g for g in gaps if 0 <= i + side * g < N]
+            if not views:
+                continue
+            j = torch.tensor(views).repeat_interleave(len(candidates))  # view-major, candidates within
+            uv, z = reproject(candidates.repeat(len(views), 1, 1), K[i].expand(len(j), 3, 3), K[j],
+                              relative_pose(cam_from_world[i].expand(len(j), 4, 4), cam_from_world[j]))
+            seen = in_image(uv, H, W) & (z > 0)
+            error = torch.where(seen, (sample(images[j].float(), uv) - images[i].float()).abs().mean(1), 0.0)
+            total = window(error.view(len(views), -1, H, W).sum(0), False)
+            count = window(seen.view(len(views), -1, H, W).sum(0).float(), False)
+            cost = torch.minimum(cost, torch.where(count > 0.5, total / count.clamp_min(1e-6), math.inf))
+        best = cost.argmin(0)
+        better = edge & (cost.gather(0, best[None])[0] < (1 - margin) * cost[0])
+        choice = torch.where(better, best, 0)
+        votes = window(F.one_hot(choice, len(candidates)).permute(2, 0, 1).float(), True)
+        choice = torch.where(votes.max(0).values > 0.5, votes.argmax(0), 0)
+        out[i] = candidates.gather(0, choice[None])[0]
+        changed += int((choice > 0).sum())
+    return out, round(changed / depth.numel(), 4)
+
+
+def predict_at(model, clip: ClipTensors, scale: float, size: tuple[int, int],
+               edge_steepness: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(N, H, W) float32 CPU depth of every frame at ``size`` (H, W), upsampled from the working
-    resolution (:func:`sharpen_depth_edges`), before any view fusion."""
-    return sharpen_depth_edges(_predict_all(model, clip, scale).float().cpu(), size, edge_steepness)
+    resolution (:func:`sharpen_depth_edges`), before any view fusion, with the extremes of its
+    edges (:func:`depth_edge_extremes`) that :func:`pick_edge_depths` chooses from."""
+    work = _predict_all(model, clip, scale).float().cpu()
+    return (sharpen_depth_edges(work, size, edge_steepness), *depth_edge_extremes(work, size))
 
 
 def _evaluate(model, clip: ClipTensors, scale: float, cfg: FinetuneConfig) -> dict:
@@ -787,18 +863,23 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
     final = _evaluate(model, clip, scale, cfg)
     history.append({"phase": "final", "losses": final})
 
-    depth, fused_views = predict_at(model, clip, scale, (rec.cameras.height, rec.cameras.width), cfg.edge_steepness), None
+    cams = rec.cameras
+    K, poses = torch.from_numpy(cams.intrinsics()).float(), torch.from_numpy(cams.poses()).float()
+    depth, near, far = predict_at(model, clip, scale, (cams.height, cams.width), cfg.edge_steepness)
+    edge_picked, fused_views = None, None
+    if cfg.edge_pick_gap > 0:
+        depth, edge_picked = pick_edge_depths(depth, near, far, frame_images(rec, (cams.width, cams.height)), K, poses,
+                                              cfg.edge_pick_gap, cfg.edge_pick_margin)
+    del near, far
     if cfg.fuse_max_gap > 0:
-        cams = rec.cameras
-        depth, fused_views = fuse_views(depth, torch.from_numpy(cams.intrinsics()).float(),
-                                        torch.from_numpy(cams.poses()).float(), cfg.fuse_max_gap, cfg.fuse_tolerance,
-                                        cfg.fuse_rounds)
+        depth, fused_views = fuse_views(depth, K, poses, cfg.fuse_max_gap, cfg.fuse_tolerance, cfg.fuse_rounds)
     depth = depth.numpy()
     np.save(stage.path / "depth.npy", depth)
     save_weights(model, stage.path / "weights.safetensors", {"architecture": type(model).__name__, "finetuned_on": str(rec.root)})
     ckpt_path.unlink(missing_ok=True)
     summary = {"pairs": len(clip.pairs), "epoch_pairs": P, "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),
                "initial": initial, "final": final, "history": history, "seconds": round(time.perf_counter() - t0, 2),
-               "flow_residual_px": round(residual, 3), "fused_views": fused_views, "resumed": resumed is not None}
+               "flow_residual_px": round(residual, 3), "edge_picked": edge_picked, "fused_views": fused_views,
+               "resumed": resumed is not None}
     stage.finish(key, summary)
     return FinetuneResult(depth, summary), key

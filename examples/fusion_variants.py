@@ -2,11 +2,13 @@
 
     python examples/fusion_variants.py runs/s18/orbit_692_60f 1:8 3:16 3:16:0.05
     python examples/fusion_variants.py runs/s33_accept/orbit_742_60f 3:16 4:16:0.15 --edge-steepness 0 16
+    python examples/fusion_variants.py runs/s34_fresh/orbit_762_60f 4:16:0.15 --edge-pick-gap 0 4
 
 Reads a `cvd bench` / `examples/bench_process.py` clip folder (its `default/work` stages and
 `gt/`), predicts every frame's depth again with the fine-tuned weights in
 `default/work/finetune` (and the run's own fine-tuning settings, or each `--edge-steepness`
-given), before any fusion, and scores it unfused and fused with each
+given), picks the depth of its edge pixels by colour with each `--edge-pick-gap` given
+(:func:`cvd.finetune.pick_edge_depths`; by default the run's own setting), and scores it unfused and fused with each
 ROUNDS:MAX_GAP[:TOLERANCE] variant (:func:`cvd.finetune.fuse_views`; tolerance 0.1 unless
 given) against the ground truth: AbsRel and δ1 with one scale per sequence, the consistency
 error overall and per gap (1 / 4 / 16, as `cvd eval`), the same error at gaps 3 / 24 / 32, which
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from cvd.finetune import ClipTensors, FinetuneConfig, fuse_views, predict_at
+from cvd.finetune import ClipTensors, FinetuneConfig, frame_images, fuse_views, pick_edge_depths, predict_at
 from cvd.flow import FlowStore
 from cvd.metrics import evaluate
 from cvd.models.weights import load_into
@@ -57,29 +59,44 @@ def main() -> None:
     parser.add_argument("--edge-steepness", type=float, nargs="+", metavar="K",
                         help="upsample with each of these finetune.edge_steepness values in turn (0: plain "
                              "bilinear); default: the run's own setting")
+    parser.add_argument("--edge-pick-gap", type=int, nargs="+", metavar="G",
+                        help="pick the edge pixels' depth by colour over the frames up to G before and after, "
+                             "with each of these finetune.edge_pick_gap values in turn (0: off); default: the "
+                             "run's own setting")
     args = parser.parse_args()
     if args.edge_steepness and min(args.edge_steepness) < 0:
         parser.error("--edge-steepness values must be >= 0")
+    if args.edge_pick_gap and min(args.edge_pick_gap) < 0:
+        parser.error("--edge-pick-gap values must be >= 0")
     run, gt = args.clip / "default", args.clip / "gt"
     if not (run / "work" / "finetune" / "weights.safetensors").is_file() or not (run / "report.json").is_file():
         parser.error(f"{run} is not a finished run with fine-tuned weights (work/finetune/weights.safetensors)")
     work, config = run / "work", json.loads((run / "report.json").read_text())["config"]
     prior = PriorDepth.load(work / "prior")
     rec = Reconstruction.load(work / "sfm")
-    cfg = FinetuneConfig(**{"edge_steepness": 0.0, **config["finetune"]})  # runs before the option: bilinear
+    cfg = FinetuneConfig(**{"edge_steepness": 0.0, "edge_pick_gap": 0, **config["finetune"]})  # older runs: off
     clip = ClipTensors(rec, FlowStore(work / "flow"), prior, cfg, "cpu")
     model = build_prior(config["prior"]["name"])
     load_into(model, work / "finetune" / "weights.safetensors")
-    K, poses = torch.from_numpy(rec.cameras.intrinsics()).float(), torch.from_numpy(rec.cameras.poses()).float()
+    cams = rec.cameras
+    K, poses = torch.from_numpy(cams.intrinsics()).float(), torch.from_numpy(cams.poses()).float()
+    images = frame_images(rec, (cams.width, cams.height))
     for steepness in args.edge_steepness or [cfg.edge_steepness]:
-        depth = predict_at(model, clip, prior.scale, (rec.cameras.height, rec.cameras.width), steepness)
-        print(f"edge steepness {steepness:g}")
-        print(line("unfused", run, gt, depth))
-        for rounds, gap, tol in args.variants:
-            t0 = time.perf_counter()
-            fused, views = fuse_views(depth, K, poses, gap, tol, rounds)
-            seconds = time.perf_counter() - t0
-            print(line(f"{rounds} x gaps 1-{gap}, {tol:g}", run, gt, fused) + f"  views {views:.1f}, {seconds:.1f} s")
+        upsampled, near, far = predict_at(model, clip, prior.scale, (cams.height, cams.width), steepness)
+        for pick_gap in args.edge_pick_gap or [cfg.edge_pick_gap]:
+            depth, picked, seconds = upsampled, 0.0, 0.0
+            if pick_gap > 0:
+                t0 = time.perf_counter()
+                depth, picked = pick_edge_depths(upsampled, near, far, images, K, poses, pick_gap, cfg.edge_pick_margin)
+                seconds = time.perf_counter() - t0
+            print(f"edge steepness {steepness:g}, edge pick gap {pick_gap} ({100 * picked:.1f} % of the pixels "
+                  f"picked, {seconds:.1f} s)")
+            print(line("unfused", run, gt, depth))
+            for rounds, gap, tol in args.variants:
+                t0 = time.perf_counter()
+                fused, views = fuse_views(depth, K, poses, gap, tol, rounds)
+                seconds = time.perf_counter() - t0
+                print(line(f"{rounds} x gaps 1-{gap}, {tol:g}", run, gt, fused) + f"  views {views:.1f}, {seconds:.1f} s")
 
 
 if __name__ == "__main__":

@@ -10,9 +10,9 @@ import torch.nn.functional as F
 
 from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
-from cvd.finetune import (FinetuneConfig, LossSpikeGuard, epoch_pair_ids, far_field_bound, fit_inverse_depth, fuse_views,
-                          guided_fill, network_depth, pose_flow_residual, sharpen_depth_edges, triangulated_targets,
-                          warm_start_lr)
+from cvd.finetune import (EDGE_MIN_RATIO, FinetuneConfig, LossSpikeGuard, depth_edge_extremes, epoch_pair_ids,
+                          far_field_bound, fit_inverse_depth, fuse_views, guided_fill, network_depth, pick_edge_depths,
+                          pose_flow_residual, sharpen_depth_edges, triangulated_targets, warm_start_lr)
 from cvd.geometry import depth_seen_from_other_view, relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
 from cvd.pairs import hierarchical_pairs
@@ -53,9 +53,10 @@ def test_guided_fill_gives_untrusted_pixels_the_depth_of_their_colour():
 
 @pytest.mark.parametrize("bad", [{"fill_lambda": -1.0}, {"fill_sigma_color": 0.0}, {"refine_channels": -1},
                                  {"fuse_max_gap": -1}, {"fuse_tolerance": 0.0}, {"fuse_rounds": 0}, {"anchor_weight": -0.5},
-                                 {"prior_weight": -1.0}, {"edge_steepness": -1.0}])
+                                 {"prior_weight": -1.0}, {"edge_steepness": -1.0}, {"edge_pick_gap": -1},
+                                 {"edge_pick_margin": 1.0}])
 def test_fill_refiner_fusion_and_weight_settings_are_checked(bad):
-    with pytest.raises(CvdError, match="fill_|refine_channels|fuse_|_weight|edge_steepness"):
+    with pytest.raises(CvdError, match="fill_|refine_channels|fuse_|_weight|edge_steepness|edge_pick"):
         FinetuneConfig(**bad).validate()
 
 
@@ -156,6 +157,34 @@ def test_edge_sharpening_makes_a_blurred_step_steep_and_leaves_a_ramp():
     inner = (slice(None), slice(None), slice(9, -9))  # the window is cut at the border
     steep_ramp, plain_ramp = sharpen_depth_edges(ramp, size, 16.0), sharpen_depth_edges(ramp, size, 0.0)
     assert ((steep_ramp - plain_ramp).abs() / plain_ramp)[inner].max() < 2e-3
+
+
+def test_edge_picking_puts_soft_depth_edges_where_the_frames_colours_say(tmp_path):
+    """Rendered orbit frames with their true depth at a third of the resolution, upsampled
+    bilinearly: at the objects' outlines many pixels float between the surfaces. Picking the near
+    or far side by the neighbouring frames' colours puts many of them on the right surface and
+    leaves every pixel off the edges as it was. On the true depth it changes little: the
+    background seen through a narrow gap, hidden from the views on both sides, is where it
+    errs (docs/pipeline.md, session 35)."""
+    clip = render_clip(SynthConfig(scene="orbit", frames=30, width=192, height=108, seed=23), tmp_path / "orbit",
+                       progress=False)
+    cams = clip.read_cameras()
+    depth = torch.from_numpy(np.stack([clip.read_depth(f.name) for f in cams.frames]))
+    images = torch.from_numpy(np.stack([clip.read_frame(f.name) for f in cams.frames])).permute(0, 3, 1, 2)
+    K, poses = torch.from_numpy(cams.intrinsics()).float(), torch.from_numpy(cams.poses()).float()
+    size = depth.shape[-2:]
+    work = F.interpolate(depth[:, None], size=(36, 64), mode="area")[:, 0]
+    soft = sharpen_depth_edges(work, size, 0.0)
+    near, far = depth_edge_extremes(work, size)
+    edge = far > EDGE_MIN_RATIO * near
+    picked, share = pick_edge_depths(soft, near, far, images, K, poses, 4, 0.2)
+    wrong = lambda d: (torch.maximum(d / depth, depth / d) > 1.25)[edge].float().mean().item()
+    assert edge.float().mean() > 0.05 and wrong(soft) > 0.05
+    assert wrong(picked) < 0.75 * wrong(soft)
+    assert 0 < share <= edge.float().mean()
+    assert torch.equal(picked[~edge], soft[~edge])
+    assert pick_edge_depths(depth, near, far, images, K, poses, 4, 0.2)[1] < 0.01  # the true depth: mostly kept
+    assert torch.equal(pick_edge_depths(soft, near, far, images, K, poses, 0, 0.2)[0], soft)  # no views: unchanged
 
 
 def test_view_fusion_averages_out_noise_and_keeps_what_disagrees(street_gt):

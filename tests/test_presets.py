@@ -87,6 +87,7 @@ def test_docs_presets_lists_every_key():
     ("prior.name='resnet'", "unknown prior"),
     ("prior.weights='missing.safetensors'", "weights file not found"),
     ("finetune.fuse_rounds=0", "fuse_rounds"),
+    ("finetune.edge_pick_margin=1", "edge_pick_margin in"),
     ("export.vis_percentiles=[98, 2]", "export.vis_percentiles must be two percentiles"),
     ("export.outlier_std=0", "export.outlier_std must be > 0"),
     ("device='tpu'", "unknown device"),

@@ -1,7 +1,10 @@
-"""``cvd bench``: the headline figures, on clips the project renders itself.
+"""``cvd bench``: the headline figures, on clips the project renders itself or on real RGB-D.
 
-Each clip of a suite is rendered with ``cvd synth`` (fixed seeds) and processed by every
-method: the prior alone (the prior stage's per-frame depth, scaled to the SfM units) and
+Each clip of a suite is rendered with ``cvd synth`` (fixed seeds), or cut from a real RGB-D
+sequence (``--suite real --data DIR``: clips of ``clip_frames`` frames every ``step`` frames,
+ground truth from the sensor depth and poses, see :mod:`cvd.rgbd`), and processed by every
+method: a constant depth (the floor any method must beat), the prior alone (the prior stage's
+per-frame depth, scaled to the SfM units) and
 ``cvd process --preset P`` for each preset, in a subprocess so that peak memory is that run's
 own. Other priors (``--prior NAME=WEIGHTS``) add, per clip, their prior-only row
 ``prior[NAME]`` and a ``default[NAME]`` run, and a table of the priors: parameters, inference
@@ -29,6 +32,7 @@ from .errors import CvdError
 from .metrics import evaluate
 from .models import PRIORS
 from .result import ResultFolder, read_json, write_json_atomic
+from .rgbd import RgbdConfig, clip_windows, read_rgbd, select_frames, write_ground_truth
 
 PREPROCESSING = ("frames", "sfm", "pairs", "flow")
 PARAMETERS = 1_971_624  # PyD-Net; model + gradients + Adam moments are 4 copies of float32
@@ -60,12 +64,23 @@ def _clips(base_seed: int) -> list[BenchClip]:
 
 
 @dataclass
+class RgbdClip:
+    """``frames`` frames of a real RGB-D sequence from ``start``, every ``step`` frames."""
+
+    name: str
+    start: int
+    step: int
+
+
+@dataclass
 class BenchSuite:
     frames: int
-    size: tuple[int, int]
-    clips: list[BenchClip]
+    size: tuple[int, int] | None  # rendered clips' size; None: the RGB-D sequence's own
+    clips: list[BenchClip | RgbdClip]
     presets: tuple[str, ...] = ("default", "fast", "paper")
     settings: list[str] = field(default_factory=list)  # --set overrides for every preset
+    data: str | None = None  # the RGB-D folder of a real suite
+    rgbd: RgbdConfig | None = None  # how to read it
 
 
 SUITES = {
@@ -75,13 +90,28 @@ SUITES = {
 }
 
 
+def real_suite(data: Path, rgbd: RgbdConfig = RgbdConfig(), clip_frames: int = 50, steps: tuple[int, ...] = (1, 2),
+               per_step: int | None = None, presets: tuple[str, ...] = ("default",)) -> BenchSuite:
+    """The suite of clips cut from a real RGB-D folder (checked here, before anything runs)."""
+    if clip_frames < 2:
+        raise CvdError(f"--clip-frames must be at least 2, got {clip_frames}")
+    n = len(read_rgbd(data, rgbd))
+    clips = [RgbdClip(f"s{step}_{start:05d}", start, step)
+             for start, step in clip_windows(n, clip_frames, steps, per_step)]
+    return BenchSuite(clip_frames, None, clips, presets, data=str(data), rgbd=rgbd)
+
+
 def _run(cmd: list[str]) -> tuple[int, str]:
     p = subprocess.run(cmd, capture_output=True, text=True)
     return p.returncode, p.stderr
 
 
-def _render(clip: BenchClip, suite: BenchSuite, gt: Path) -> None:
+def _render(clip: BenchClip | RgbdClip, suite: BenchSuite, gt: Path) -> None:
     if ResultFolder(gt).is_complete():
+        return
+    if isinstance(clip, RgbdClip):
+        seq = read_rgbd(Path(suite.data), suite.rgbd)
+        write_ground_truth(seq, select_frames(len(seq), clip.start, clip.start + suite.frames * clip.step, clip.step), gt)
         return
     code, err = _run([sys.executable, "-m", "cvd", "synth", str(gt), "--frames", str(suite.frames),
                       "--size", f"{suite.size[0]}x{suite.size[1]}", *clip.synth_args(), "--overwrite", "--quiet"])
@@ -101,12 +131,24 @@ def prior_folder(run: Path, dst: Path) -> Path:
     return dst
 
 
-def scores(pred: Path, gt: Path) -> dict:
-    m = evaluate(pred, gt)
+def scores(pred: Path, gt: Path, depth: np.ndarray | None = None) -> dict:
+    """A run's figures against ground truth (``depth`` (N, H, W) scored in place of its own),
+    with its focal length and the true one, both in the ground truth's pixels."""
+    m = evaluate(pred, gt, depth)
     d, p = m["depth"], m["poses"]
+    pc, gc = ResultFolder(pred).read_cameras(), ResultFolder(gt).read_cameras()
     return {"abs_rel": d["sequence"]["abs_rel"], "delta1": d["sequence"]["delta1"],
             "consistency": m["consistency"]["mean"], "abs_rel_by_frame": d["abs_rel_by_frame"],
-            "rotation_error_deg": p.get("rotation_error_deg_median"), "ate_percent": p.get("ate_percent")}
+            "rotation_error_deg": p.get("rotation_error_deg_median"), "ate_percent": p.get("ate_percent"),
+            "focal_px": round(float(pc.frames[0].K[0, 0]) * gc.width / pc.width, 1),
+            "true_focal_px": round(float(gc.frames[0].K[0, 0]), 1)}
+
+
+def constant_row(clip: str, run: Path, gt: Path) -> dict:
+    """One depth for every pixel of every frame, on a run's cameras: the floor any method must beat."""
+    cams = ResultFolder(run).read_cameras()
+    flat = np.ones((len(cams.frames), cams.height, cams.width), np.float32)
+    return {"clip": clip, "method": "constant", "exit": 0, **scores(run, gt, flat)}
 
 
 def _stage_key(run: Path, stage: str) -> str | None:
@@ -191,12 +233,13 @@ def _prior_row(clip: str, run: Path, run_row: dict, clip_dir: Path, prior: Bench
 
 
 def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = True,
-              priors: list[BenchPrior] = ()) -> dict:
+              priors: list[BenchPrior] = (), suite: BenchSuite | None = None) -> dict:
     """Run (or continue) a suite into ``out`` (with ``priors`` compared under the default
-    preset); returns the results."""
-    if suite_name not in SUITES:
-        raise CvdError(f"unknown suite {suite_name!r}", hint=f"use one of {', '.join(SUITES)}")
-    suite = SUITES[suite_name]
+    preset); returns the results. ``suite``: the clips of a suite that is not in SUITES
+    (:func:`real_suite`)."""
+    suite = suite or SUITES.get(suite_name)
+    if suite is None:
+        raise CvdError(f"unknown suite {suite_name!r}", hint=f"use one of {', '.join(SUITES)}, or real with --data DIR")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "results.json"
@@ -229,6 +272,8 @@ def run_bench(suite_name: str, out: Path, threads: int = 0, progress: bool = Tru
             if row["exit"] == 0 and (first is None or prior is not None):
                 alone = _method("prior", prior)
                 rows.append(done.get((clip.name, alone)) or _prior_row(clip.name, run, row, clip_dir, prior))
+            if row["exit"] == 0 and first is None:
+                rows.append(done.get((clip.name, "constant")) or constant_row(clip.name, run, clip_dir / "gt"))
             first = first or (run if row["exit"] == 0 else None)
             record(row)
     for prior in [BenchPrior(DEFAULT_PRIOR)] + list(priors):
@@ -341,18 +386,18 @@ def format_row(r: dict) -> str:
 def markdown(results: dict) -> str:
     lines = [f"`cvd bench --suite {results['suite']}`, {results['date']}, {results['machine']}; "
              f"{results['seconds']:.0f} s in all.", "",
-             "| clip | method | AbsRel | δ1 | consistency | rot. err (°) | ATE % | end to end (s) | peak MB "
-             "| AbsRel / prior | consistency / prior | speed-up vs paper |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| clip | method | AbsRel | δ1 | consistency | rot. err (°) | ATE % | focal px (true) | end to end (s) "
+             "| peak MB | AbsRel / prior | consistency / prior | speed-up vs paper |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     fmt = lambda v, f: "" if v is None else format(v, f)
     for r in results["rows"]:
         if r["exit"]:
             lines.append(f"| {r['clip']} | {r['method']} | exit {r['exit']}: {r['error'].replace('|', '/')} "
-                         "| | | | | | | | | |")
+                         "| | | | | | | | | | |")
             continue
         lines.append(f"| {r['clip']} | {r['method']} | {r['abs_rel']:.4f} | {r['delta1']:.3f} | {r['consistency']:.4f} "
                      f"| {fmt(r.get('rotation_error_deg'), '.3f')} | {fmt(r.get('ate_percent'), '.3f')} "
-                     f"| {fmt(r.get('end_to_end_s'), '.1f')} | {fmt(r.get('peak_rss_mb'), '.0f')} "
+                     f"| {_focal(r)} | {fmt(r.get('end_to_end_s'), '.1f')} | {fmt(r.get('peak_rss_mb'), '.0f')} "
                      f"| {fmt(r.get('abs_rel_vs_prior'), '.2f')} | {fmt(r.get('consistency_vs_prior'), '.2f')} "
                      f"| {fmt(r.get('speedup_vs_paper'), '.1f')} |")
     lines += ["", "Time per stage (s):", "", "| clip | method | " + " | ".join(STAGES) + " |",
@@ -374,6 +419,10 @@ def markdown(results: dict) -> str:
                          f"| {p['inference_increase_mb']:.0f} | {fmt(p['prior_abs_rel'], '.4f')} "
                          f"| {fmt(p['finetuned_abs_rel'], '.4f')} | {fmt(p['finetuned_consistency'], '.4f')} | {p['clips']} |")
     return "\n".join(lines) + "\n"
+
+
+def _focal(row: dict) -> str:
+    return f"{row['focal_px']:.0f} ({row['true_focal_px']:.0f})" if row.get("focal_px") else ""
 
 
 def plot(results: dict, out: Path) -> None:

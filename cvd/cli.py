@@ -41,11 +41,56 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _rgbd_config(args):
+    from .rgbd import RgbdConfig
+
+    return RgbdConfig(layout=args.layout, depth_scale=args.depth_scale, color_intrinsics=args.color_intrinsics,
+                      depth_intrinsics=args.depth_intrinsics)
+
+
+def _add_rgbd_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--layout", default="auto", choices=["auto", "frames", "tum"],
+                   help="RGB-D folder layout: frames (rgb/, depth/, pose/, camera-intrinsics.txt; 7-Scenes) or tum "
+                        "(rgb.txt, depth.txt, groundtruth.txt); auto: whichever the folder holds (default: auto)")
+    p.add_argument("--depth-scale", type=float, default=None, metavar="UNITS",
+                   help="depth file units per metre (default: the layout's, 1000 for frames, 5000 for tum)")
+    p.add_argument("--color-intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
+                   help="the colour camera's intrinsics when depth comes from another, unregistered sensor "
+                        "(default: those of the folder's intrinsics file, i.e. registered depth)")
+    p.add_argument("--depth-intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
+                   help="the depth camera's intrinsics (default: the folder's intrinsics file)")
+
+
+def _eval_ground_truth(args, tmp: Path) -> Path:
+    """GT as a result folder: itself, or the frames --gt-frames of an RGB-D folder written to ``tmp``."""
+    from .rgbd import read_rgbd, select_frames, write_ground_truth
+
+    if (args.gt / "cameras.json").is_file() and args.gt_frames is None:
+        return args.gt
+    seq = read_rgbd(args.gt, _rgbd_config(args))
+    start, stop, step = args.gt_frames or (0, None, 1)
+    return write_ground_truth(seq, select_frames(len(seq), start, stop, step), tmp).root
+
+
+def _gt_frames(text: str) -> tuple[int, int | None, int]:
+    try:
+        parts = [int(v) if v else None for v in text.split(":")]
+    except ValueError:
+        parts = []
+    if not 1 <= len(parts) <= 3 or parts[0] is None:
+        raise argparse.ArgumentTypeError(f"expected START[:STOP[:STEP]] such as 0:50:2, got {text!r}")
+    parts += [None] * (3 - len(parts))
+    return parts[0], parts[1], parts[2] or 1
+
+
 def _cmd_eval(args) -> int:
+    import tempfile
+
     from .metrics import evaluate, format_table
     from .result import write_json_atomic
 
-    metrics = evaluate(args.pred, args.gt)
+    with tempfile.TemporaryDirectory(prefix="cvd-eval-gt-") as tmp:
+        metrics = evaluate(args.pred, _eval_ground_truth(args, Path(tmp) / "gt"))
     if args.json:
         write_json_atomic(Path(args.json), metrics)
     print(format_table(metrics, by_depth=args.by_depth))
@@ -104,7 +149,7 @@ PROCESS_OPTIONS = {
     "fps": ("frames", "fps"), "max_frames": ("frames", "max_frames"), "start": ("frames", "start"),
     "end": ("frames", "end"), "sfm_long_side": ("frames", "sfm_long_side"),
     "depth_long_side": ("frames", "depth_long_side"),
-    "camera_model": ("sfm", "camera_model"), "intrinsics": ("sfm", "intrinsics"), "mapper": ("sfm", "mapper"),
+    "camera_model": ("sfm", "camera_model"), "intrinsics": ("sfm", "intrinsics"), "fov": ("sfm", "initial_fov"), "mapper": ("sfm", "mapper"),
     "matching": ("sfm", "matching"), "mask_dir": ("sfm", "mask_dir"),
     "max_gap": ("pairs", "max_gap"), "flow_method": ("flow", "method"), "dis_preset": ("flow", "dis_preset"),
     "prior": ("prior", "name"), "weights": ("prior", "weights"),
@@ -143,6 +188,20 @@ LOW_TRIANGULATED = 0.3  # warn below this share of triangulated pixels (measured
 STEAL_NOTE = 0.05  # note the hypervisor's share of the CPU time above this (a shared cloud machine)
 
 
+def _focal_lines(focal: dict | None) -> list[str]:
+    """The camera's focal length, with a warning when the clip does not determine it."""
+    if not focal:
+        return []
+    lines = [f"  focal       {focal['px']:.0f} px ({'from --intrinsics' if focal['source'] == 'given' else focal['source']})"]
+    if not focal["determined"]:
+        used = (f"used the {focal['px']:.0f} px of the field-of-view guess instead of SfM's {focal['sfm_px']:.0f} px"
+                if focal["source"] == "field of view" else f"kept SfM's {focal['sfm_px']:.0f} px")
+        lines.append(f"  warning     the clip does not pin down the focal length (its points are seen from directions at "
+                     f"most {focal['parallax_deg']:.1f} deg apart); {used}. Depth and shape scale with a wrong focal "
+                     "length: pass --intrinsics fx,fy,cx,cy if you know it")
+    return lines
+
+
 def summary_text(r: dict, out: Path) -> str:
     """The one-screen summary printed at the end of ``cvd process``."""
     st = r["stages"]
@@ -151,6 +210,7 @@ def summary_text(r: dict, out: Path) -> str:
     if "sfm" in st:
         lines.append(f"  frames      {st['frames']['frames']} at {st['frames']['depth_size'][0]}x{st['frames']['depth_size'][1]}, "
                      f"registered {st['sfm']['registered']}, sparse points {st['sfm']['points']}")
+        lines += _focal_lines(st["sfm"].get("focal"))
     if "finetune" in st:
         ft = st["finetune"]
         lines.append(f"  pairs       {ft['pairs']} used ({ft['epoch_pairs']} of them in the epochs), "
@@ -242,8 +302,18 @@ def _cmd_export_model(args) -> int:
 def _cmd_bench(args) -> int:
     from .bench import BenchPrior, run_bench
 
+    from .bench import real_suite
+
+    suite = None
+    if args.suite == "real":
+        if args.data is None:
+            raise CvdError("--suite real needs --data DIR, a real RGB-D folder", hint="see docs/benchmarks.md, 'Real RGB-D'")
+        suite = real_suite(args.data, _rgbd_config(args), args.clip_frames, tuple(args.steps), args.clips_per_step,
+                           tuple(args.presets))
+    elif args.data is not None:
+        raise CvdError("--data is for --suite real", hint="the quick and full suites render their own clips")
     results = run_bench(args.suite, args.out, threads=args.threads, progress=not args.quiet,
-                        priors=[BenchPrior.parse(text) for text in args.prior])
+                        priors=[BenchPrior.parse(text) for text in args.prior], suite=suite)
     print(f"cvd bench: {len(results['rows'])} rows in {results['seconds']:.0f} s; "
           f"{args.out / 'results.md'}, results.json and plots in {args.out}")
     return 0
@@ -289,7 +359,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="compare a result folder with ground truth",
                        description="Depth, consistency and pose metrics of PRED against GT (frames matched by source_index).")
     p.add_argument("pred", type=Path, help="result folder to evaluate")
-    p.add_argument("gt", type=Path, help="ground-truth result folder (e.g. written by cvd synth)")
+    p.add_argument("gt", type=Path, help="ground truth: a result folder (e.g. written by cvd synth), or a real RGB-D "
+                                         "folder (see --layout); PRED's frame k is matched to its frame START + k * STEP")
+    p.add_argument("--gt-frames", type=_gt_frames, default=None, metavar="START[:STOP[:STEP]]",
+                   help="the RGB-D frames PRED was made from, e.g. 300:400:2 for every second frame from 300 "
+                        "(default: all, from 0)")
+    _add_rgbd_options(p)
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics as JSON")
     p.add_argument("--by-depth", action="store_true",
                    help="also print the error per ground-truth depth band (0-2 m, 2-4 m, ... >= 256 m): the share of "
@@ -413,6 +488,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "lower reprojection error (docs/pipeline.md) (default: auto)")
     g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
                    help="known pinhole intrinsics in input-frame pixels; kept fixed (the global mapper then runs first)")
+    g.add_argument("--fov", type=float, default=None, metavar="DEG",
+                   help="the camera's field of view across the long side of the frame: where SfM's focal length starts, "
+                        "and the focal length used when the clip has too little parallax to determine it (default: 65, "
+                        "typical of phone video; sfm.initial_fov)")
     g.add_argument("--mapper", choices=["incremental", "global"], default=None,
                    help="COLMAP mapper; the other one is tried when too few frames register (default: global)")
     g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default=None,
@@ -506,9 +585,20 @@ def build_parser() -> argparse.ArgumentParser:
                                    "shaky clip with blur and noise; fixed seeds) and run the prior alone and the "
                                    "default, fast and paper presets on each. Writes OUT/results.json, results.md "
                                    "and plots; a rerun continues an interrupted benchmark.")
-    p.add_argument("--suite", choices=["quick", "full"], default="quick",
+    p.add_argument("--suite", choices=["quick", "full", "real"], default="quick",
                    help="quick: 12 frames at 320x180, depth at 192x108 (under 10 minutes on 2 cores); full: 60 frames at "
-                        "640x360 (about 2 hours, mostly the paper preset) (default: quick)")
+                        "640x360 (about 2 hours, mostly the paper preset); real: clips cut from the real RGB-D folder "
+                        "--data, scored against its sensor depth and poses (default: quick)")
+    p.add_argument("--data", type=Path, default=None, metavar="DIR",
+                   help="--suite real: the RGB-D folder (layouts: see --layout)")
+    p.add_argument("--clip-frames", type=int, default=50, metavar="N", help="--suite real: frames per clip (default: 50)")
+    p.add_argument("--steps", type=int, nargs="+", default=[1, 2], metavar="STEP",
+                   help="--suite real: clips take every STEP-th frame, for each STEP given (default: 1 2)")
+    p.add_argument("--clips-per-step", type=int, default=None, metavar="K",
+                   help="--suite real: K clips per step spread over the sequence (default: every non-overlapping one)")
+    p.add_argument("--presets", nargs="+", default=["default"], metavar="PRESET",
+                   help="--suite real: the presets run on each clip (default: default)")
+    _add_rgbd_options(p)
     p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder (default: runs/bench)")
     p.add_argument("--threads", type=int, default=0, help="threads per run, 0 = all cores (default: 0)")
     p.add_argument("--prior", action="append", default=[], metavar="NAME[=WEIGHTS]",

@@ -24,7 +24,7 @@ import pycolmap  # isort: skip
 import logging
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +33,7 @@ from .cache import StageDir, fingerprint
 from .device import cpu_threads
 from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .frames import Frames
-from .geometry import rescale_intrinsics
+from .geometry import matrix_from_quaternion, quaternion_from_matrix, rescale_intrinsics
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
 
 MAPPERS = ("incremental", "global")
@@ -42,6 +42,7 @@ MAPPERS = ("incremental", "global")
 # mapper 0.07 deg and 0.02 %. With known intrinsics it runs first even when "incremental" is
 # asked for: with the camera held fixed, pycolmap 4.2.1's incremental mapper registered 4 of the
 # 60 frames of orbit 502, the global mapper all 60 (0.04 deg).
+WEAK_FOCAL = ("fov", "keep")
 MATCHING = ("auto", "exhaustive", "sequential")
 # Sequential matching is a plain sliding window. COLMAP's quadratic overlap (pairs at gaps 2^k
 # only, 297 pairs for 60 frames) made GLOMAP fail on the rendered orbit 502: 2.6 deg median
@@ -95,7 +96,12 @@ class SfmConfig:
     treated as unregistered (0: off; see :func:`pose_outliers`); tracks_per_view: the global
     mapper keeps the longest tracks until each frame sees this many (0: all tracks; see
     DEFAULT_TRACKS_PER_VIEW); sift_upsample: SIFT runs on the SfM images doubled in size (COLMAP's
-    default; see _run_colmap); seed: random seed of COLMAP's RANSAC and mappers, so that a rerun
+    default; see _run_colmap); initial_fov: field of view in degrees across the image's long side
+    that the focal length starts from (COLMAP's own start, 1.2 x the long side, is 45 deg; phone
+    video and depth cameras see 57-70 deg); min_focal_parallax: the sparse points' triangulation
+    angle (90th percentile, degrees) below which the focal length counts as not determined by
+    the clip (see FocalCheck); weak_focal: then "fov" maps again with the focal length of
+    ``initial_fov`` held fixed, "keep" keeps SfM's; both are reported; seed: random seed of COLMAP's RANSAC and mappers, so that a rerun
     gives the same reconstruction (-1: a new one each run)."""
 
     camera_model: str = "auto"
@@ -108,6 +114,9 @@ class SfmConfig:
     overlap: int = 20
     max_features: int = 4096
     sift_upsample: bool = True
+    initial_fov: float = 65.0
+    min_focal_parallax: float = 6.0
+    weak_focal: str = "fov"
     mask_dir: Path | None = None
     min_registered: float = 0.5
     max_homography_inliers: float = 0.97
@@ -138,6 +147,9 @@ class SfmConfig:
             ("overlap", self.overlap, self.overlap >= 1, ">= 1"),
             ("exhaustive_max_frames", self.exhaustive_max_frames, self.exhaustive_max_frames >= 0, ">= 0"),
             ("max_features", self.max_features, self.max_features >= 64, ">= 64"),
+            ("initial_fov", self.initial_fov, 10 <= self.initial_fov <= 150, "degrees in [10, 150]"),
+            ("min_focal_parallax", self.min_focal_parallax, self.min_focal_parallax >= 0, ">= 0 degrees (0: always trust SfM)"),
+            ("weak_focal", self.weak_focal, self.weak_focal in WEAK_FOCAL, " or ".join(WEAK_FOCAL)),
             ("min_registered", self.min_registered, share(self.min_registered), "in (0, 1]"),
             ("fallback_below", self.fallback_below, share(self.fallback_below), "in (0, 1]"),
             ("max_homography_inliers", self.max_homography_inliers, share(self.max_homography_inliers), "in (0, 1]"),
@@ -212,36 +224,15 @@ def _camera_to_opencv(camera) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]]), dist
 
 
-def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
-    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
-    y = np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
-    z = np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
-    x = np.copysign(x, R[2, 1] - R[1, 2])
-    y = np.copysign(y, R[0, 2] - R[2, 0])
-    z = np.copysign(z, R[1, 0] - R[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
-
-
-def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def interpolate_pose(T0: np.ndarray, T1: np.ndarray, w: float) -> np.ndarray:
     """cam_from_world between two poses: rotation slerp, camera-centre lerp, ``w`` in [0, 1]."""
-    q0, q1 = _quat_from_matrix(T0[:3, :3]), _quat_from_matrix(T1[:3, :3])
+    q0, q1 = quaternion_from_matrix(T0[:3, :3]), quaternion_from_matrix(T1[:3, :3])
     if q0 @ q1 < 0:
         q1 = -q1
     dot = np.clip(q0 @ q1, -1, 1)
     theta = np.arccos(dot)
     q = q0 if theta < 1e-9 else (np.sin((1 - w) * theta) * q0 + np.sin(w * theta) * q1) / np.sin(theta)
-    R = _matrix_from_quat(q)
+    R = matrix_from_quaternion(q)
     c = (1 - w) * (-T0[:3, :3].T @ T0[:3, 3]) + w * (-T1[:3, :3].T @ T1[:3, 3])
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, -R @ c
@@ -320,32 +311,41 @@ def _map(cfg: SfmConfig, mapper: str, db: Path, images: Path, out: Path, fixed_i
     return pycolmap.global_mapping(db, images, out, opts)
 
 
-def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tuple[object, str, dict]:
-    """Features, matching, parallax check and mapping; returns (model, mapper, diagnostics)."""
-    db = root / "database.db"
-    images = frames.root / "sfm"
-    names = [f"{f.name}.jpg" for f in frames.frames]
+def _reader_options(frames: Frames, cfg: SfmConfig, root: Path):
+    """How COLMAP reads the images: the first camera model, the starting or known intrinsics, masks."""
     reader = pycolmap.ImageReaderOptions()
-    fixed = cfg.intrinsics is not None
-    if fixed:
-        models = ("PINHOLE",)
-    else:
-        models = AUTO_CAMERA_MODELS if cfg.camera_model == "auto" else (cfg.camera_model,)
-    reader.camera_model = models[0]
-    if fixed:
-        K_in = np.array([[cfg.intrinsics[0], 0, cfg.intrinsics[2]], [0, cfg.intrinsics[1], cfg.intrinsics[3]], [0, 0, 1]])
-        K_s = rescale_intrinsics(K_in, frames.input_size, frames.sfm_size)
-        reader.camera_params = ",".join(str(v) for v in (K_s[0, 0], K_s[1, 1], K_s[0, 2] + 0.5, K_s[1, 2] + 0.5))
+    reader.camera_model = _camera_models(cfg)[0]
+    reader.default_focal_length_factor = 0.5 / np.tan(np.radians(cfg.initial_fov) / 2)
+    if cfg.intrinsics is not None:
+        reader.camera_params = ",".join(str(v) for v in _colmap_pinhole(cfg.intrinsics, frames))
     if cfg.mask_dir is not None:
         _write_masks(frames, Path(cfg.mask_dir), root / "masks")
         reader.mask_path = str(root / "masks")
+    return reader
+
+
+def _camera_models(cfg: SfmConfig) -> tuple[str, ...]:
+    if cfg.intrinsics is not None:
+        return ("PINHOLE",)
+    return AUTO_CAMERA_MODELS if cfg.camera_model == "auto" else (cfg.camera_model,)
+
+
+def _colmap_pinhole(intrinsics, frames: Frames) -> tuple[float, float, float, float]:
+    """``fx, fy, cx, cy`` in input-frame pixels -> COLMAP's PINHOLE parameters at SfM resolution."""
+    K_in = np.array([[intrinsics[0], 0, intrinsics[2]], [0, intrinsics[1], intrinsics[3]], [0, 0, 1]])
+    K_s = rescale_intrinsics(K_in, frames.input_size, frames.sfm_size)
+    return K_s[0, 0], K_s[1, 1], K_s[0, 2] + 0.5, K_s[1, 2] + 0.5
+
+
+def _extract_and_match(frames: Frames, cfg: SfmConfig, db: Path, reader, threads: int) -> None:
+    images = frames.root / "sfm"
+    names = [f"{f.name}.jpg" for f in frames.frames]
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads
     extraction.sift.max_num_features = cfg.max_features
     # COLMAP's first octave -1 doubles the image. Without it (sift_upsample = false) SfM took about
     # half the time on the rendered 640x360 clips with depth as accurate, but on the real fox
-    # capture GLOMAP then registered some frames wrongly: 19.9 deg mean rotation off the map with
-    # it, and fine-tuning raised the loss (docs/pipeline.md, session 32)
+    # capture GLOMAP then registered some frames wrongly (docs/pipeline.md, "sfm")
     extraction.sift.first_octave = -1 if cfg.sift_upsample else 0
     # the images enter the database in frame order first: parallel extraction would number them in
     # the order its threads finish, and the mappers' results depend on that numbering
@@ -366,27 +366,32 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
         pairing.quadratic_overlap = False  # see MATCHING
         pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
                                   verification_options=verification, device=pycolmap.Device.cpu)
-    homography_fraction = _check_parallax(db, cfg, root)
 
-    tried = {}
+
+def _map_models(frames: Frames, cfg: SfmConfig, db: Path, root: Path, threads: int, models: tuple[str, ...],
+                fixed: bool, tried: dict) -> tuple[object, str]:
+    """Each camera model with the mappers in turn until one registers enough frames with a
+    plausible camera; returns the best (model, mapper) and records every try in ``tried``."""
+    images = frames.root / "sfm"
     best, best_mapper, best_score = None, cfg.mapper, None
-    enough = int(np.ceil(cfg.fallback_below * len(names)))
+    enough = int(np.ceil(cfg.fallback_below * len(frames.frames)))
     first = "global" if fixed else cfg.mapper  # see the note at MAPPERS
     order = [first] + ([m for m in MAPPERS if m != first] if cfg.fallback_global else [])
-    for model in models:
-        if model != reader.camera_model:
+    for k, model in enumerate(models):
+        if k:
             set_camera_model(db, model)
         for mapper in order:
             t0 = time.perf_counter()
-            recs = _map(cfg, mapper, db, images, root / f"sparse_{model}_{mapper}", fixed, threads)
+            recs = _map(cfg, mapper, db, images, root / f"sparse_{model}_{mapper}_{len(tried)}", fixed, threads)
             rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
             n = rec.num_reg_images() if rec is not None else 0
             error = float(rec.compute_mean_reprojection_error()) if n else float("inf")
             camera = next(iter(rec.cameras.values())) if n else None
             plausible = camera is not None and plausible_distortion(camera)
-            tried[f"{model}/{mapper}"] = {"registered": n, "reprojection_error_px": round(error, 4),
-                                          "distortion_px": round(distortion_shift_px(camera), 3) if camera else float("nan"),
-                                          "seconds": round(time.perf_counter() - t0, 1)}
+            tried[f"{model}/{mapper}" + ("/fixed" if fixed else "")] = {
+                "registered": n, "reprojection_error_px": round(error, 4),
+                "distortion_px": round(distortion_shift_px(camera), 3) if camera else float("nan"),
+                "seconds": round(time.perf_counter() - t0, 1)}
             score = (min(n, enough), plausible, -error)  # enough frames, a plausible camera, the lower error
             if rec is not None and (best_score is None or score > best_score):
                 best, best_mapper, best_score = rec, mapper, score
@@ -394,7 +399,25 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
                 break
         if n >= enough and plausible:
             break  # see AUTO_CAMERA_MODELS
-    return best, best_mapper, {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
+    return best, best_mapper
+
+
+def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tuple[object, str, dict]:
+    """Features, matching, parallax check, mapping and the focal-length check; returns (model,
+    mapper, diagnostics)."""
+    db = root / "database.db"
+    _extract_and_match(frames, cfg, db, _reader_options(frames, cfg, root), threads)
+    homography_fraction = _check_parallax(db, cfg, root)
+    tried = {}
+    rec, mapper = _map_models(frames, cfg, db, root, threads, _camera_models(cfg), cfg.intrinsics is not None, tried)
+    focal = check_focal(rec, cfg, frames) if rec is not None else None
+    if focal is not None and focal.source == "field of view":
+        set_camera_params(db, "PINHOLE", _colmap_pinhole(focal.intrinsics, frames))
+        rec, mapper = _map_models(frames, cfg, db, root, threads, ("PINHOLE",), True, tried)
+    diagnostics = {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
+    if focal is not None:
+        diagnostics["focal"] = asdict(focal)
+    return rec, mapper, diagnostics
 
 
 def distortion_shift_px(camera) -> float:
@@ -412,6 +435,64 @@ def plausible_distortion(camera) -> bool:
     """Whether the camera's lens distortion moves no image corner by more than
     MAX_PLAUSIBLE_DISTORTION of the image diagonal (see AUTO_CAMERA_MODELS)."""
     return distortion_shift_px(camera) <= MAX_PLAUSIBLE_DISTORTION * np.hypot(camera.width, camera.height)
+
+
+@dataclass
+class FocalCheck:
+    """Whether the clip pins down the focal length (docs/pipeline.md, "Focal length").
+
+    A focal length that is off is absorbed by depth and motion when the rays to each point meet
+    at small angles, so SfM keeps about the focal length it started from: ``parallax_deg`` is the
+    90th percentile over the sparse points of the largest angle between the rays that see them.
+    Below ``SfmConfig.min_focal_parallax`` the focal length counts as not determined, and with
+    ``SfmConfig.weak_focal = "fov"`` the map is made again with the focal length of
+    ``SfmConfig.initial_fov``. Focal lengths are in input-frame pixels."""
+
+    sfm_px: float  # what SfM found
+    parallax_deg: float
+    determined: bool
+    source: str  # "sfm", "given" (--intrinsics) or "field of view" (the guess, after a weak SfM focal)
+    px: float  # the focal length of the cameras written
+    intrinsics: tuple[float, float, float, float] | None = None  # fx, fy, cx, cy used for "field of view"
+
+
+def triangulation_angles(rec) -> np.ndarray:
+    """(P,) largest angle in degrees between the rays from each sparse point to its registered frames."""
+    centres = {im.image_id: im.projection_center() for im in rec.images.values() if im.has_pose}
+    angles = []
+    for point in rec.points3D.values():
+        rays = np.array([centres[e.image_id] - point.xyz for e in point.track.elements if e.image_id in centres])
+        if len(rays) < 2:
+            continue
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        angles.append(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1, 1))))
+    return np.asarray(angles)
+
+
+def check_focal(rec, cfg: SfmConfig, frames: Frames) -> FocalCheck:
+    """How the map's focal length was found and whether the clip determines it (see FocalCheck)."""
+    cam = next(iter(rec.cameras.values()))
+    sfm_px = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])) * frames.input_size[0] / cam.width
+    angles = triangulation_angles(rec)
+    parallax = float(np.percentile(angles, 90)) if angles.size else 0.0
+    if cfg.intrinsics is not None:
+        return FocalCheck(sfm_px, round(parallax, 2), True, "given", sfm_px)
+    determined = parallax >= cfg.min_focal_parallax
+    if determined or cfg.weak_focal != "fov":
+        return FocalCheck(sfm_px, round(parallax, 2), determined, "sfm", sfm_px)
+    W, H = frames.input_size
+    f = 0.5 * max(W, H) / np.tan(np.radians(cfg.initial_fov) / 2)
+    return FocalCheck(sfm_px, round(parallax, 2), False, "field of view", f, (f, f, (W - 1) / 2, (H - 1) / 2))
+
+
+def set_camera_params(db: Path, model: str, params) -> None:
+    """Give the database's one camera a model and parameters, marked as a known calibration."""
+    with pycolmap.Database.open(db) as d:
+        cam = d.read_camera(1)
+        new = pycolmap.Camera.create_from_model_name(1, model, 1.0, cam.width, cam.height)
+        new.params = list(params)
+        new.has_prior_focal_length = True
+        d.update_camera(new)
 
 
 def set_camera_model(db: Path, model: str) -> None:

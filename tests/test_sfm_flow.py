@@ -59,6 +59,36 @@ def test_poses_are_accurate(room_run):
     gt, result = room_run
     assert result.report["stages"]["sfm"]["registered"] == 24
     _assert_accurate_poses(gt, result.out)
+    focal = result.report["stages"]["sfm"]["focal"]
+    true_f = gt.read_cameras().frames[0].K[0, 0]
+    assert focal["determined"] and focal["source"] == "sfm" and focal["parallax_deg"] > 6
+    assert abs(focal["px"] / true_f - 1) < 0.02
+
+
+@pytest.mark.parametrize("weak_focal", ["fov", "keep"])
+def test_a_focal_length_the_clip_does_not_determine_is_flagged_and_replaced_by_the_fov_guess(room_run, tmp_path,
+                                                                                              weak_focal):
+    """A parallax floor above the clip's: the focal length counts as weak; "fov" maps again with the
+    field-of-view guess held fixed, "keep" keeps SfM's; the summary says which."""
+    from cvd.cli import summary_text
+    from cvd.sfm import SfmConfig
+
+    gt, first = room_run
+    cfg = ProcessConfig(sfm=SfmConfig(min_focal_parallax=90.0, weak_focal=weak_focal, initial_fov=70.0))
+    result = process(gt.frames_dir, tmp_path / "out", cfg, stop_after="sfm", progress=False)
+    focal = result.report["stages"]["sfm"]["focal"]
+    assert not focal["determined"] and focal["sfm_px"] == pytest.approx(first.report["stages"]["sfm"]["focal"]["px"], rel=1e-3)
+    K = ResultFolder(result.out).read_cameras().frames[0].K
+    guess = 0.5 * 320 / np.tan(np.radians(35))
+    if weak_focal == "fov":
+        assert focal["source"] == "field of view" and focal["px"] == pytest.approx(guess)
+        assert K[0, 0] * 320 / ResultFolder(result.out).read_cameras().width == pytest.approx(guess, rel=1e-6)
+        assert any(k.endswith("/fixed") for k in result.report["stages"]["sfm"]["mappers_tried"])
+    else:
+        assert focal["source"] == "sfm" and focal["px"] == focal["sfm_px"]
+    text = summary_text(result.report, result.out)
+    assert "does not pin down the focal length" in text and "--intrinsics" in text
+    assert ("field-of-view guess" in text) == (weak_focal == "fov")
 
 
 def test_sequential_matching_gives_accurate_poses(room_run, tmp_path):

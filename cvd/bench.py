@@ -221,7 +221,8 @@ def _process(clip_dir: Path, preset: str, suite: BenchSuite, first: Path | None,
     return {"method": method, "exit": 0, **({"weights": str(prior.weights)} if prior else {}),
             **scores(out, clip_dir / "gt"), "seconds": seconds,
             "end_to_end_s": round(sum(seconds.values()), 1), "peak_rss_mb": peak,
-            "working_size": ft["working_size"], "pairs": ft["pairs"]}
+            "working_size": ft["working_size"], "pairs": ft["pairs"],
+            "focal_source": report["stages"]["sfm"].get("focal", {}).get("source")}
 
 
 def _prior_row(clip: str, run: Path, run_row: dict, clip_dir: Path, prior: BenchPrior | None) -> dict:
@@ -422,7 +423,11 @@ def markdown(results: dict) -> str:
 
 
 def _focal(row: dict) -> str:
-    return f"{row['focal_px']:.0f} ({row['true_focal_px']:.0f})" if row.get("focal_px") else ""
+    """The focal length found (true), with where it came from when that was not SfM."""
+    if not row.get("focal_px"):
+        return ""
+    source = row.get("focal_source")
+    return f"{row['focal_px']:.0f} ({row['true_focal_px']:.0f})" + (f", {source}" if source not in (None, "sfm") else "")
 
 
 def plot(results: dict, out: Path) -> None:

@@ -63,10 +63,10 @@ def _add_rgbd_options(p: argparse.ArgumentParser) -> None:
 
 def _eval_ground_truth(args, tmp: Path) -> Path:
     """GT as a result folder: itself, or the frames --gt-frames of an RGB-D folder written to ``tmp``."""
-    from .rgbd import read_rgbd, select_frames, write_ground_truth
+    from .rgbd import looks_like_rgbd, read_rgbd, select_frames, write_ground_truth
 
-    if (args.gt / "cameras.json").is_file() and args.gt_frames is None:
-        return args.gt
+    if args.gt_frames is None and ((args.gt / "cameras.json").is_file() or not looks_like_rgbd(args.gt)):
+        return args.gt  # a result folder, or neither kind: evaluate() says what a result folder needs
     seq = read_rgbd(args.gt, _rgbd_config(args))
     start, stop, step = args.gt_frames or (0, None, 1)
     return write_ground_truth(seq, select_frames(len(seq), start, stop, step), tmp).root
@@ -302,7 +302,9 @@ def _cmd_export_model(args) -> int:
 def _cmd_bench(args) -> int:
     from .bench import BenchPrior, run_bench
 
-    from .bench import real_suite
+    from dataclasses import replace
+
+    from .bench import SUITES, real_suite
 
     suite = None
     if args.suite == "real":
@@ -312,6 +314,8 @@ def _cmd_bench(args) -> int:
                            tuple(args.presets))
     elif args.data is not None:
         raise CvdError("--data is for --suite real", hint="the quick and full suites render their own clips")
+    if args.set:
+        suite = replace(suite or SUITES[args.suite], settings=[*(suite or SUITES[args.suite]).settings, *args.set])
     results = run_bench(args.suite, args.out, threads=args.threads, progress=not args.quiet,
                         priors=[BenchPrior.parse(text) for text in args.prior], suite=suite)
     print(f"cvd bench: {len(results['rows'])} rows in {results['seconds']:.0f} s; "
@@ -598,6 +602,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--suite real: K clips per step spread over the sequence (default: every non-overlapping one)")
     p.add_argument("--presets", nargs="+", default=["default"], metavar="PRESET",
                    help="--suite real: the presets run on each clip (default: default)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a setting for every run, as in cvd process (e.g. sfm.initial_fov=60; repeatable): measure a "
+                        "setting on your own captures; give another --out for each variant")
     _add_rgbd_options(p)
     p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder (default: runs/bench)")
     p.add_argument("--threads", type=int, default=0, help="threads per run, 0 = all cores (default: 0)")

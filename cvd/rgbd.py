@@ -123,6 +123,15 @@ def _read_intrinsics_file(root: Path) -> np.ndarray | None:
     raise CvdError(f"{path} holds {values.size} numbers", hint="write the 3x3 K, or one line fx fy cx cy")
 
 
+def looks_like_rgbd(root: Path) -> bool:
+    """Whether a folder holds one of the RGB-D layouts (not whether it is complete)."""
+    try:
+        detect_layout(Path(root))
+    except CvdError:
+        return False
+    return True
+
+
 def detect_layout(root: Path) -> str:
     if (root / "rgb.txt").is_file() and (root / "depth.txt").is_file():
         return "tum"

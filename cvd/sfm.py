@@ -24,7 +24,7 @@ import pycolmap  # isort: skip
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -413,7 +413,11 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
     focal = check_focal(rec, cfg, frames) if rec is not None else None
     if focal is not None and focal.source == "field of view":
         set_camera_params(db, "PINHOLE", _colmap_pinhole(focal.intrinsics, frames))
-        rec, mapper = _map_models(frames, cfg, db, root, threads, ("PINHOLE",), True, tried)
+        fixed, fixed_mapper = _map_models(frames, cfg, db, root, threads, ("PINHOLE",), True, tried)
+        if fixed is not None and fixed.num_reg_images() >= rec.num_reg_images():
+            rec, mapper = fixed, fixed_mapper
+        else:  # the guess explains fewer frames: keep SfM's camera (still reported as not determined)
+            focal = replace(focal, source="sfm", px=focal.sfm_px, intrinsics=None)
     diagnostics = {"mappers_tried": tried, "homography_inlier_median": homography_fraction}
     if focal is not None:
         diagnostics["focal"] = asdict(focal)

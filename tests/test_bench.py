@@ -23,7 +23,7 @@ def test_bench_runs_scores_and_resumes(tmp_path, monkeypatch):
     results = run_bench("tiny", tmp_path / "out", threads=2, progress=False, priors=[other])
     tmp_path = tmp_path / "out"
     rows = {r["method"]: r for r in results["rows"]}
-    assert set(rows) == {"prior", "fast", "prior[lapdepth-lite]", "fast[lapdepth-lite]"}
+    assert set(rows) == {"constant", "prior", "fast", "prior[lapdepth-lite]", "fast[lapdepth-lite]"}
     assert all(r["exit"] == 0 for r in rows.values())
     lap, lap_prior = rows["fast[lapdepth-lite]"], rows["prior[lapdepth-lite]"]
     assert lap["abs_rel_vs_prior"] == pytest.approx(lap["abs_rel"] / lap_prior["abs_rel"], rel=1e-2)
@@ -37,6 +37,9 @@ def test_bench_runs_scores_and_resumes(tmp_path, monkeypatch):
     assert priors["pydnet"]["prior_abs_rel"] == pytest.approx(rows["prior"]["abs_rel"], abs=1e-4)
     fast, prior = rows["fast"], rows["prior"]
     assert fast["abs_rel"] < prior["abs_rel"] and fast["abs_rel_vs_prior"] < 1
+    assert fast["abs_rel"] < 0.5 * rows["constant"]["abs_rel"]
+    true_f = fast["true_focal_px"]
+    assert abs(fast["focal_px"] / true_f - 1) < 0.05 and fast["focal_source"] == "sfm"
     assert len(fast["abs_rel_by_frame"]) == 10 and fast["rotation_error_deg"] < 1.0
     assert fast["end_to_end_s"] > 0 and fast["peak_rss_mb"] > 100 and set(fast["seconds"]) >= {"sfm", "finetune"}
     table = (tmp_path / "results.md").read_text()
@@ -60,3 +63,31 @@ def test_bench_prior_argument_is_checked(tmp_path):
         BenchPrior.parse(f"fastmde={tmp_path / 'missing.safetensors'}")
     with pytest.raises(CvdError, match="no shipped weights"):
         BenchPrior.parse("fastmde")
+
+
+def test_bench_real_suite_cuts_an_rgbd_folder_into_clips_and_scores_each(tmp_path, capsys):
+    """``cvd bench --suite real``: clips cut from an RGB-D folder (here a rendered clip written in
+    the 7-Scenes layout), the constant-depth floor, the prior and the preset, every clip listed."""
+    from cvd.cli import main
+    from cvd.synth import SynthConfig, render_clip
+    from tests.test_rgbd import _frames_layout
+
+    clip = render_clip(SynthConfig(scene="room", frames=24, width=256, height=144, seed=32), tmp_path / "clip", progress=False)
+    data = _frames_layout(clip, tmp_path / "rgbd")
+    out = tmp_path / "bench"
+    args = ["bench", "--suite", "real", "--data", str(data), "--clip-frames", "10", "--steps", "1", "2",
+            "--clips-per-step", "1", "--presets", "fast", "--out", str(out), "--threads", "2", "--quiet",
+            "--set", "finetune.warm_start_steps=30"]
+    assert main(args) == 0
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert {(r["clip"], r["method"]) for r in rows} == {(c, m) for c in ("s1_00000", "s2_00000")
+                                                       for m in ("constant", "prior", "fast")}
+    gt = json.loads((out / "s2_00000" / "gt" / "report.json").read_text())
+    assert gt["source_frames"][:3] == ["frame-000000.color.png", "frame-000002.color.png", "frame-000004.color.png"]
+    for r in rows:
+        assert r["exit"] == 0 and r["true_focal_px"] == pytest.approx(clip.read_cameras().frames[0].K[0, 0], abs=0.1)
+    fast = [r for r in rows if r["method"] == "fast"]
+    assert all(r["abs_rel"] < 0.5 * c["abs_rel"] for r, c in zip(fast, [r for r in rows if r["method"] == "constant"]))
+    assert "| s2_00000 | fast |" in (out / "results.md").read_text()
+    assert main(["bench", "--suite", "real", "--out", str(out)]) == 2
+    assert "--suite real needs --data DIR" in capsys.readouterr().err

@@ -16,7 +16,7 @@ from cvd.geometry import quaternion_from_matrix
 from cvd.metrics import evaluate
 from cvd.rgbd import RgbdConfig, clip_windows, depth_in_color_camera, read_rgbd, select_frames, write_ground_truth
 
-from conftest import copy_result
+from tests.conftest import copy_result
 
 SHARED_RGBD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_rgbd" / "7scenes_kitchen"
 

@@ -196,9 +196,9 @@ def _focal_lines(focal: dict | None) -> list[str]:
     if not focal["determined"]:
         used = (f"used the {focal['px']:.0f} px of the field-of-view guess instead of SfM's {focal['sfm_px']:.0f} px"
                 if focal["source"] == "field of view" else f"kept SfM's {focal['sfm_px']:.0f} px")
-        lines.append(f"  warning     the clip does not pin down the focal length (its points are seen from directions at "
-                     f"most {focal['parallax_deg']:.1f} deg apart); {used}. Depth and shape scale with a wrong focal "
-                     "length: pass --intrinsics fx,fy,cx,cy if you know it")
+        lines.append(f"  warning     the clip does not pin down the focal length (9 in 10 of its points are seen from "
+                     f"directions under {focal['parallax_deg']:.1f} deg apart); {used}. A wrong focal length distorts "
+                     "depth and shape: pass --intrinsics fx,fy,cx,cy (or --fov DEG) if you know the camera")
     return lines
 
 

@@ -1,4 +1,4 @@
-"""Pinhole camera geometry: pure, batched torch functions (plus a numpy helper for intrinsics).
+"""Pinhole camera geometry: pure, batched torch functions (plus numpy helpers for intrinsics and quaternions).
 
 Conventions: OpenCV camera axes (x right, y down, z forward); pixel centres at
 integer coordinates; poses are ``cam_from_world`` (4, 4) matrices; depth is z

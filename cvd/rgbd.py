@@ -33,6 +33,7 @@ LAYOUTS = ("auto", "frames", "tum")
 DEPTH_UNITS_PER_METRE = {"frames": 1000.0, "tum": 5000.0}
 INTRINSICS_FILES = ("camera-intrinsics.txt", "intrinsics.txt")
 TIMESTAMP_TOLERANCE_S = 0.02  # TUM's own association tolerance
+FRAMES_LAYOUT_FPS = 30.0  # the frames layout has no timestamps; 7-Scenes records at 30 fps
 PLAUSIBLE_MEDIAN_DEPTH_M = (0.1, 100.0)  # a hand-held capture's median depth, for the scale check
 
 
@@ -178,7 +179,7 @@ def _read_frames_layout(root: Path) -> tuple[list[Path], list[Path], np.ndarray,
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise CvdError(f"pose {poses[n]} is not a finite 4x4 matrix", hint="a pose file holds a 4x4 camera-to-world matrix")
         world_from_cam.append(T)
-    return [color[n] for n in names], [depth[n] for n in names], np.stack(world_from_cam), np.arange(len(names)) / 30.0
+    return [color[n] for n in names], [depth[n] for n in names], np.stack(world_from_cam), np.arange(len(names)) / FRAMES_LAYOUT_FPS
 
 
 def _tum_list(path: Path, columns: int) -> list[list[str]]:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .result import read_json, write_json_atomic
 
-STAGES = ("frames", "sfm", "pairs", "flow", "prior", "finetune", "export")  # in pipeline order
+STAGES = ("frames", "sfm", "pairs", "flow", "prior", "finetune", "inbetween", "export")  # in pipeline order
 
 
 def fingerprint(*parts) -> str:

@@ -6,6 +6,7 @@ Coloured depth is inverse depth with **one normalisation for the whole clip**
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +18,8 @@ from tqdm import tqdm
 
 from .errors import CvdError, check_settings
 from .geometry import transform_points, unproject
-from .result import Cameras, ResultFolder
+from .inbetween import Inbetween
+from .result import Cameras, ResultFolder, read_image
 
 
 @dataclass
@@ -185,18 +187,20 @@ def render_preview(geometry, cameras: Cameras, median_depth: float, path: Path, 
 VIDEO_CODECS = ("libx264", "mpeg4")  # tried in order with PyAV; OpenCV's mp4v is the last resort
 
 
-def write_video(path: Path, frames: list[np.ndarray], fps: float) -> str:
-    """RGB uint8 frames to an mp4 file (odd sizes padded to even); returns the codec used.
+def write_video(path: Path, frames, fps: float) -> str:
+    """RGB uint8 frames (an iterable, read once) to an mp4 file (odd sizes padded to even); returns the codec used.
 
     H.264 (yuv420p, what browsers and phones play) through PyAV's libx264; where that encoder is
     missing, MPEG-4 part 2 through PyAV, and without PyAV OpenCV's mp4v. Written to a temporary
     name and renamed, so an interrupted run leaves no half file."""
-    if not frames:
+    frames = iter(frames)
+    first = next(frames, None)
+    if first is None:
         raise CvdError(f"no frames to write to {path}", hint="the clip has no frames")
-    h, w = frames[0].shape[:2]
+    h, w = first.shape[:2]
     H, W = h + h % 2, w + w % 2
     padded = (cv2.copyMakeBorder(np.ascontiguousarray(f[..., :3], np.uint8), 0, H - h, 0, W - w, cv2.BORDER_CONSTANT)
-              for f in frames)
+              for f in itertools.chain([first], frames))
     tmp = path.with_name(f".{path.stem}.tmp.mp4")
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -250,22 +254,33 @@ def _write_video_cv(path: Path, frames, fps: float, size: tuple[int, int], final
 
 
 def run(result: ResultFolder, cameras: Cameras, images: list[np.ndarray], prior: np.ndarray, final: np.ndarray,
-        cfg: ExportConfig, fps: float, progress: bool = True) -> dict:
-    """Write depth/, depth_vis/, depth.mp4 and pointcloud.ply into ``result``; returns a summary."""
+        cfg: ExportConfig, fps: float, progress: bool = True, inbetween: Inbetween | None = None) -> dict:
+    """Write depth/, depth_vis/, depth.mp4 and pointcloud.ply into ``result``; returns a summary.
+
+    ``cameras``, ``images``, ``prior`` and ``final`` are the keyframes'; the frames of ``inbetween``
+    (read one at a time) join them in time order in depth/ and the video; the point cloud is the keyframes'."""
     cfg.validate()
     lo, hi = inverse_depth_range(final, cfg.vis_percentiles)
     vis_dir = result.root / "depth_vis"
     vis_dir.mkdir(parents=True, exist_ok=True)
-    panels = []
-    for k, cam in enumerate(tqdm(cameras.frames, desc="export", unit="frame", disable=not progress)):
-        result.write_depth(cam.name, final[k])
-        vis = colorize(final[k], lo, hi)
-        cv2.imwrite(str(vis_dir / f"{cam.name}.png"), cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
-        panels.append(np.concatenate([images[k], colorize(prior[k], lo, hi), vis], axis=1))
-    write_video(result.root / "depth.mp4", panels, cfg.video_fps or fps)
+    keyframes = [(cam, lambda k=k: (images[k], prior[k], final[k])) for k, cam in enumerate(cameras.frames)]
+    between = [(cam, lambda cam=cam: (read_image(inbetween.image_path(cam.name)), inbetween.prior(cam.name),
+                                      inbetween.depth(cam.name))) for cam in (inbetween.cameras if inbetween else [])]
+    in_order = sorted(keyframes + between, key=lambda entry: entry[0].source_index)
+
+    def panels():
+        for cam, read in tqdm(in_order, desc="export", unit="frame", disable=not progress):
+            image, prior_depth, depth = read()
+            result.write_depth(cam.name, depth)
+            vis = colorize(depth, lo, hi)
+            cv2.imwrite(str(vis_dir / f"{cam.name}.png"), cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))
+            yield np.concatenate([image, colorize(prior_depth, lo, hi), vis], axis=1)
+
+    write_video(result.root / "depth.mp4", panels(), cfg.video_fps or fps)
     cloud = point_cloud(final, images, cameras, cfg)
     write_geometry(result.root / "pointcloud.ply", cloud)
-    return {"inverse_depth_range": [lo, hi], "points": len(cloud.points), "video_fps": cfg.video_fps or fps}
+    return {"inverse_depth_range": [lo, hi], "points": len(cloud.points), "video_fps": cfg.video_fps or fps,
+            "frames": len(in_order)}
 
 
 GEOMETRY_FORMATS = ("ply", "pcd", "xyz", "mesh")

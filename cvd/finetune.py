@@ -206,13 +206,18 @@ def frame_images(rec: Reconstruction, size: tuple[int, int]) -> torch.Tensor:
     return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2)
 
 
+def working_size(size: tuple[int, int], resolution: float) -> tuple[int, int]:
+    """(w, h) the network trains and predicts at: ``resolution`` times the depth resolution ``size`` (W, H)."""
+    return max(8, round(size[0] * resolution)), max(8, round(size[1] * resolution))
+
+
 class ClipTensors:
     """Everything fine-tuning reads, at working resolution, as tensors on ``device``."""
 
     def __init__(self, rec: Reconstruction, store: FlowStore, prior: PriorDepth, cfg: FinetuneConfig, device):
         cams = rec.cameras
         W0, H0 = cams.width, cams.height
-        self.size = (max(8, round(W0 * cfg.resolution)), max(8, round(H0 * cfg.resolution)))
+        self.size = working_size((W0, H0), cfg.resolution)
         W, H = self.size
         self.device = device
         self.images = frame_images(rec, self.size).float().div(255).to(device)

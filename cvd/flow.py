@@ -104,7 +104,8 @@ class PairFlow:
     mask_ji: np.ndarray
 
 
-def _estimator(cfg: FlowConfig):
+def flow_estimator(cfg: FlowConfig):
+    """A function (grey_a, grey_b) -> (H, W, 2) flow a -> b of the configured method."""
     if cfg.method == "dis":
         dis = cv2.DISOpticalFlow_create(DIS_PRESETS[cfg.dis_preset])
         return lambda a, b: dis.calc(a, b, None)
@@ -356,8 +357,8 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
         """Flow and masks of one pair, saved; returns its off-line pixels, valid shares and repaired share."""
         i, j = pair
         if not hasattr(per_thread, "estimate"):
-            per_thread.estimate = _estimator(cfg)
-            per_thread.deepflow = _estimator(FlowConfig(method="deepflow")) if use_fallback else None
+            per_thread.estimate = flow_estimator(cfg)
+            per_thread.deepflow = flow_estimator(FlowConfig(method="deepflow")) if use_fallback else None
         grey_i, grey_j = grey(i), grey(j)
         if cfg.match_exposure:
             grey_j = match_exposure(grey_i, grey_j)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import bisect
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -30,9 +30,10 @@ class FramesConfig:
     """Frame selection and resolutions.
 
     fps: resample to this rate by timestamp; max_frames: keep at most this many,
-    uniformly; start/end: seconds. With none of fps/max_frames, clips of up to
-    ``long_clip_frames`` frames keep every frame and longer ones are sampled
-    uniformly to that many. ``folder_fps`` gives image folders their timestamps;
+    uniformly; start/end: seconds. Of the frames kept, at most ``long_clip_frames``,
+    spread uniformly, are keyframes (SfM, flow and fine-tuning run on them); with
+    ``all_frames`` every other kept frame gets its pose and depth from the keyframes around
+    it (:mod:`cvd.inbetween`), else only keyframes are kept. ``folder_fps`` gives image folders their timestamps;
     fewer than ``min_frames`` usable frames is an error.
     A frame is dropped as a repeat of the last kept one (a paused clip) when
     fewer than ``duplicate_fraction`` of its pixels at depth resolution differ
@@ -47,6 +48,7 @@ class FramesConfig:
     sfm_long_side: int = 1024
     depth_long_side: int = 384
     long_clip_frames: int = 300
+    all_frames: bool = True
     folder_fps: float = 30.0
     min_frames: int = 2
     duplicate_fraction: float = 0.002
@@ -85,6 +87,7 @@ class Frames:
     sfm_size: tuple[int, int]
     depth_size: tuple[int, int]
     source_names: list[str]  # input file stem (folders) or zero-padded source index (videos)
+    inbetween: list[FrameInfo] = field(default_factory=list)  # kept frames that are not keyframes, in time order
 
     def sfm_path(self, name: str) -> Path:
         return self.root / "sfm" / f"{name}.jpg"
@@ -92,11 +95,14 @@ class Frames:
     def depth_path(self, name: str) -> Path:
         return self.root / "depth" / f"{name}.png"
 
+    def inbetween_path(self, name: str) -> Path:
+        return self.root / "inbetween" / f"{name}.png"
+
     @classmethod
     def load(cls, root: Path) -> "Frames":
         d = read_json(root / "frames.json", "frames index")
         return cls(root, [FrameInfo(**f) for f in d["frames"]], tuple(d["input_size"]), tuple(d["sfm_size"]),
-                   tuple(d["depth_size"]), d["source_names"])
+                   tuple(d["depth_size"]), d["source_names"], [FrameInfo(**f) for f in d.get("inbetween", [])])
 
 
 def natural_key(name: str):
@@ -409,10 +415,18 @@ def select_indices(count: int, fps: float, cfg: FramesConfig, timestamps: np.nda
                 restart = next_t == -np.inf or t[i] >= next_t + 1.0 / cfg.fps - 1e-6
                 next_t = (t[i] if restart else next_t) + 1.0 / cfg.fps
         idx = np.array(chosen, int)
-    limit = cfg.max_frames if cfg.max_frames else (None if cfg.fps else cfg.long_clip_frames)
-    if limit and len(idx) > limit:
-        idx = idx[np.unique(np.round(np.linspace(0, len(idx) - 1, limit)).astype(int))]
+    if cfg.max_frames and len(idx) > cfg.max_frames:
+        idx = idx[uniform_subset(len(idx), cfg.max_frames)]
+    if not cfg.all_frames and len(idx) > cfg.long_clip_frames:
+        idx = idx[uniform_subset(len(idx), cfg.long_clip_frames)]
     return [int(i) for i in idx]
+
+
+def uniform_subset(count: int, limit: int) -> np.ndarray:
+    """Positions of at most ``limit`` of ``count`` items, spread uniformly, first and last included."""
+    if count <= limit:
+        return np.arange(count)
+    return np.unique(np.round(np.linspace(0, count - 1, limit)).astype(int))
 
 
 def input_fingerprint(path: Path) -> str:
@@ -435,12 +449,16 @@ def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) 
     root = stage.begin()
     (root / "sfm").mkdir()
     (root / "depth").mkdir()
+    (root / "inbetween").mkdir()
     indices = select_indices(source.count, source.fps, cfg, source.timestamps)
+    key_positions = set(uniform_subset(len(indices), cfg.long_clip_frames).tolist())
     kept: list[FrameInfo] = []
+    inbetween: list[FrameInfo] = []
     names: list[str] = []
     sizes = None
     prev_small = None
-    for i, img in tqdm(source.read(indices), total=len(indices), desc="frames", unit="frame", disable=not progress):
+    reading = tqdm(source.read(indices), total=len(indices), desc="frames", unit="frame", disable=not progress)
+    for position, (i, img) in enumerate(reading):
         h, w = img.shape[:2]
         if sizes is None:
             sizes = (w, h), sfm_size(w, h, cfg.sfm_long_side), depth_size(w, h, cfg.depth_long_side)
@@ -452,21 +470,25 @@ def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) 
         if prev_small is not None and (np.abs(grey - prev_small) > 4).mean() < cfg.duplicate_fraction:
             continue
         prev_small = grey
-        name = frame_name(len(kept))
-        cv2.imwrite(str(root / "sfm" / f"{name}.jpg"), cv2.resize(img, sizes[1], interpolation=cv2.INTER_AREA),
+        info = FrameInfo(frame_name(len(kept) + len(inbetween)), i, round(source.timestamp(i), 6))
+        if position not in key_positions:
+            cv2.imwrite(str(root / "inbetween" / f"{info.name}.png"), small)
+            inbetween.append(info)
+            continue
+        cv2.imwrite(str(root / "sfm" / f"{info.name}.jpg"), cv2.resize(img, sizes[1], interpolation=cv2.INTER_AREA),
                     [cv2.IMWRITE_JPEG_QUALITY, 95])
-        cv2.imwrite(str(root / "depth" / f"{name}.png"), small)
-        kept.append(FrameInfo(name, i, round(source.timestamp(i), 6)))
+        cv2.imwrite(str(root / "depth" / f"{info.name}.png"), small)
+        kept.append(info)
         names.append(source.source_name(i))
     if len(kept) < cfg.min_frames:
         raise CvdError(f"only {len(kept)} usable frame(s) in {input_path}, at least {cfg.min_frames} needed",
                        hint="the clip is too short or its frames are identical")
-    frames = Frames(root, kept, sizes[0], sizes[1], sizes[2], names)
+    frames = Frames(root, kept, sizes[0], sizes[1], sizes[2], names, inbetween)
     write_json_atomic(root / "frames.json", {
-        "frames": [f.__dict__ for f in kept], "input_size": sizes[0], "sfm_size": sizes[1],
+        "frames": [f.__dict__ for f in kept], "inbetween": [f.__dict__ for f in inbetween], "input_size": sizes[0], "sfm_size": sizes[1],
         "depth_size": sizes[2], "source_names": names, "source_fps": source.fps, "source_frames": source.count,
         "decoder": source.decoder,
     })
-    stage.finish(key, {"frames": len(kept), "selected": len(indices), "duplicates_dropped": len(indices) - len(kept),
+    stage.finish(key, {"frames": len(kept), "inbetween": len(inbetween), "selected": len(indices), "duplicates_dropped": len(indices) - len(kept) - len(inbetween),
                        "input_size": sizes[0], "sfm_size": sizes[1], "depth_size": sizes[2]})
     return frames, key

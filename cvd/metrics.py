@@ -128,13 +128,15 @@ def consistency_error(
     cam_from_world: np.ndarray,
     gaps=CONSISTENCY_GAPS,
     chunk: int = 8,
+    sources: np.ndarray | None = None,
 ) -> dict:
     """Multi-view consistency of (already scaled) predicted depth.
 
     :func:`pair_consistency` over the pairs (i, i+g) for each gap g, with the reference cameras.
 
     Args:
-        preds, gts: N arrays (H, W); K: (N, 3, 3); cam_from_world: (N, 4, 4).
+        preds, gts: N arrays (H, W); K: (N, 3, 3); cam_from_world: (N, 4, 4); sources: (N,) bool,
+        only the pairs whose frame i it marks count (None: all).
     Returns:
         {"mean": over all pixels of all pairs, "per_gap": {g: mean}, "pixels": count}
     """
@@ -147,6 +149,10 @@ def consistency_error(
         s_sum, s_cnt = 0.0, 0
         for start in range(0, max(len(preds) - g, 0), chunk):
             i = torch.arange(start, min(start + chunk, len(preds) - g))
+            if sources is not None:
+                i = i[torch.from_numpy(np.asarray(sources, bool))[i]]
+                if len(i) == 0:
+                    continue
             j = i + g
             err, m = pair_consistency(D[i], D[j], G[i], G[j], Kt[i], Kt[j], geometry.relative_pose(Pt[i], Pt[j]))
             err = err[m]
@@ -218,6 +224,7 @@ class _Matched:
     gt_poses: np.ndarray
     pred_poses: np.ndarray
     registered: np.ndarray
+    keyframe: np.ndarray
 
 
 def _gt_on_grid(depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -256,7 +263,8 @@ def match_frames(pred: ResultFolder, gt: ResultFolder, depth: np.ndarray | None 
         gd.append(g)
         Ks.append(K)
     return _Matched(pd, gd, np.stack(Ks), np.stack([g.cam_from_world for _, g in pairs]),
-                    np.stack([p.cam_from_world for p, _ in pairs]), np.array([p.registered for p, _ in pairs]))
+                    np.stack([p.cam_from_world for p, _ in pairs]), np.array([p.registered for p, _ in pairs]),
+                    np.array([p.keyframe for p, _ in pairs]))
 
 
 def evaluate(pred_dir, gt_dir, depth: np.ndarray | None = None, gaps=CONSISTENCY_GAPS) -> dict:
@@ -272,7 +280,22 @@ def evaluate(pred_dir, gt_dir, depth: np.ndarray | None = None, gaps=CONSISTENCY
     poses = {"registered_fraction": float(m.registered.sum()) / n_gt}
     if m.registered.sum() >= 3:
         poses.update(pose_metrics(m.pred_poses[m.registered], m.gt_poses[m.registered]))
-    return {"frames": len(m.pred_depth), "depth": errors, "consistency": consistency, "poses": poses}
+    out = {"frames": len(m.pred_depth), "depth": errors, "consistency": consistency, "poses": poses}
+    if not m.keyframe.all():
+        out["by_kind"] = {kind: _kind_metrics(m, scaled, errors["scale"], chosen, gaps)
+                          for kind, chosen in (("keyframes", m.keyframe), ("inbetween", ~m.keyframe))}
+    return out
+
+
+def _kind_metrics(m: _Matched, scaled: list[np.ndarray], scale: float, chosen: np.ndarray, gaps) -> dict:
+    """AbsRel and delta1 (under the sequence's scale) and the consistency error of the pairs that
+    start at the ``chosen`` frames, for keyframes and frames between keyframes apart."""
+    picked = np.nonzero(chosen)[0]
+    p_all, g_all = pooled_depths([m.pred_depth[k] for k in picked], [m.gt_depth[k] for k in picked], scale)
+    errors = depth_errors(p_all, g_all)
+    consistency = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses, gaps, sources=chosen)
+    return {"frames": int(len(picked)), "abs_rel": errors["abs_rel"], "delta1": errors["delta1"],
+            "consistency": consistency["mean"]}
 
 
 def format_table(metrics: dict, by_depth: bool = False) -> str:
@@ -292,6 +315,9 @@ def format_table(metrics: dict, by_depth: bool = False) -> str:
         + ", ".join(f"gap {g}: {v:.4f}" for g, v in c["per_gap"].items()) + ")",
         f"registered frames       {p['registered_fraction']:.3f}",
     ]
+    for kind, k in metrics.get("by_kind", {}).items():
+        lines.append(f"{kind:<23s} {k['frames']} frames: abs_rel {k['abs_rel']:.4f}  delta1 {k['delta1']:.4f}  "
+                     f"consistency {k['consistency']:.4f}")
     if "ate" in p:
         lines.append(f"rotation error (deg)    mean {p['rotation_error_deg_mean']:.3f}  median {p['rotation_error_deg_median']:.3f}")
         lines.append(f"ATE                     {p['ate']:.4g}  ({p['ate_percent']:.3f} % of extent)")

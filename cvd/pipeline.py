@@ -19,7 +19,7 @@ import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from . import export, finetune, flow, frames, pairs, prior, sfm
+from . import export, finetune, flow, frames, inbetween, pairs, prior, sfm
 from .cache import STAGES, fingerprint
 from .device import check_device_name, cpu_ticks, limit_cpu_threads, machine_summary, select_device
 from .errors import CvdError
@@ -47,13 +47,15 @@ class ProcessConfig:
     flow: flow.FlowConfig = field(default_factory=flow.FlowConfig)
     prior: prior.PriorConfig = field(default_factory=prior.PriorConfig)
     finetune: finetune.FinetuneConfig = field(default_factory=finetune.FinetuneConfig)
+    inbetween: inbetween.InbetweenConfig = field(default_factory=inbetween.InbetweenConfig)
     export: export.ExportConfig = field(default_factory=export.ExportConfig)
     device: str = "auto"
     threads: int = 0
 
     def validate(self) -> None:
         """Check every stage's settings, so that a bad one stops the run before any stage starts."""
-        for stage_config in (self.frames, self.sfm, self.pairs, self.flow, self.prior, self.finetune, self.export):
+        for stage_config in (self.frames, self.sfm, self.pairs, self.flow, self.prior, self.finetune, self.inbetween,
+                             self.export):
             stage_config.validate()
         check_device_name(self.device)
         if self.threads < 0:
@@ -242,11 +244,18 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         tuned, key = timed("finetune", lambda: finetune.run(rec, store, prior_depth, config.prior, work,
                                                             config.finetune, fingerprint(key, prior_key), device, progress))
         summaries["finetune"] = tuned.summary
+    between = None
+    if wanted("inbetween") and fr.inbetween:
+        between, key = timed("inbetween", lambda: inbetween.run(fr, rec, tuned, prior_depth, work, config.inbetween,
+                                                                config.finetune, config.prior, config.flow, key, device,
+                                                                progress))
+        summaries["inbetween"] = between.summary
+        _export_inbetween(rec, between, result)
     if wanted("export"):
         images = [read_image(rec.image_path(f.name)) for f in rec.cameras.frames]
-        fps = _clip_fps(rec)
+        fps = _clip_fps(rec.cameras.frames + (between.cameras if between else []))
         summaries["export"] = timed("export", lambda: export.run(result, rec.cameras, images, prior_depth.depth,
-                                                                 tuned.depth, config.export, fps, progress))
+                                                                 tuned.depth, config.export, fps, progress, between))
     report = {
         "status": "complete" if last == STAGES[-1] else "partial", "stopped_after": stop_after,
         "input": str(input_path), "config": asdict(config), "config_hash": settings_hash(config),
@@ -264,8 +273,9 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
     return Result(out, report)
 
 
-def _clip_fps(rec: sfm.Reconstruction) -> float:
-    t = [f.timestamp for f in rec.cameras.frames]
+def _clip_fps(cameras: list) -> float:
+    """Frames per second of the written frames (from their timestamps), within 1-60."""
+    t = sorted(f.timestamp for f in cameras)
     if len(t) < 2 or t[-1] <= t[0]:
         return 10.0
     return max(1.0, min(60.0, (len(t) - 1) / (t[-1] - t[0])))
@@ -279,3 +289,11 @@ def _export_frames_and_cameras(rec: sfm.Reconstruction, result: ResultFolder) ->
     for f in rec.cameras.frames:
         shutil.copyfile(rec.image_path(f.name), result.frames_dir / f"{f.name}.png")
     result.write_cameras(rec.cameras)
+
+
+def _export_inbetween(rec: sfm.Reconstruction, between: inbetween.Inbetween, result: ResultFolder) -> None:
+    """The frames between keyframes into OUT/frames, and every frame's camera, in time order, into OUT/cameras.json."""
+    for f in between.cameras:
+        shutil.copyfile(between.image_path(f.name), result.frames_dir / f"{f.name}.png")
+    frames_in_order = sorted(rec.cameras.frames + between.cameras, key=lambda f: f.source_index)
+    result.write_cameras(dataclasses.replace(rec.cameras, frames=frames_in_order))

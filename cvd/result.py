@@ -35,6 +35,7 @@ class FrameCamera:
     K: np.ndarray
     cam_from_world: np.ndarray
     registered: bool = True
+    keyframe: bool = True  # False: a frame between keyframes (long clips), placed by cvd.inbetween
 
     def centre(self) -> np.ndarray:
         """(3,) camera centre in world coordinates."""
@@ -49,6 +50,7 @@ class FrameCamera:
             "K": np.asarray(self.K, float).tolist(),
             "cam_from_world": np.asarray(self.cam_from_world, float).tolist(),
             "registered": bool(self.registered),
+            "keyframe": bool(self.keyframe),
         }
 
     @classmethod
@@ -60,6 +62,7 @@ class FrameCamera:
             K=np.asarray(d["K"], np.float64).reshape(3, 3),
             cam_from_world=np.asarray(d["cam_from_world"], np.float64).reshape(4, 4),
             registered=bool(d.get("registered", True)),
+            keyframe=bool(d.get("keyframe", True)),
         )
 
 

@@ -230,6 +230,15 @@ def _camera_to_opencv(camera) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]]), dist
 
 
+def undistorter(K: np.ndarray, dist: np.ndarray, size: tuple[int, int]):
+    """A function from a (H, W, 3) image at ``size`` (W, H) to the undistorted image with the same
+    ``K`` (OpenCV distortion ``dist`` (5,); all zero: the image itself)."""
+    if not np.any(dist):
+        return lambda img: img
+    map1, map2 = cv2.initUndistortRectifyMap(K, np.asarray(dist, float), None, K, size, cv2.CV_32FC1)
+    return lambda img: cv2.remap(img, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
 def interpolate_pose(T0: np.ndarray, T1: np.ndarray, w: float) -> np.ndarray:
     """cam_from_world between two poses: rotation slerp, camera-centre lerp, ``w`` in [0, 1]."""
     q0, q1 = quaternion_from_matrix(T0[:3, :3]), quaternion_from_matrix(T1[:3, :3])
@@ -706,13 +715,11 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
 
     (root / "images").mkdir()
     W, H = frames.depth_size
-    map1, map2 = cv2.initUndistortRectifyMap(K_d, dist, None, K_d, (W, H), cv2.CV_32FC1)
+    undistort = undistorter(K_d, dist, (W, H))
     out_frames = []
     for new, k in enumerate(keep):
         f = frames.frames[k]
-        img = cv2.imread(str(frames.depth_path(f.name)), cv2.IMREAD_COLOR)
-        und = cv2.remap(img, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) if dist.any() else img
-        cv2.imwrite(str(root / "images" / f"{f.name}.png"), und)
+        cv2.imwrite(str(root / "images" / f"{f.name}.png"), undistort(cv2.imread(str(frames.depth_path(f.name)), cv2.IMREAD_COLOR)))
         out_frames.append(FrameCamera(f.name, f.source_index, f.timestamp, K_d, P[new], not interpolated[k]))
     cameras = Cameras(W, H, "sfm", out_frames)
     write_json_atomic(root / "cameras.json", cameras.to_json())
@@ -726,6 +733,7 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
         "path_breaks": [frames.frames[k].name for k in breaks], "cut_off": [frames.frames[k].name for k in cut_off],
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "camera_model": cam.model.name, "camera_params": [float(v) for v in cam.params], "scale_to_unit_median_depth": scale,
+        "distortion": [float(v) for v in dist],
     }
     stage.finish(key, summary)
     return Reconstruction.load(root), key

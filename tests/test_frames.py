@@ -13,8 +13,25 @@ def test_select_indices_by_fps_count_and_time():
     assert select_indices(100, 30.0, FramesConfig(max_frames=5)) == [0, 25, 50, 74, 99]
     idx = select_indices(90, 30.0, FramesConfig(start=1.0, end=2.0))
     assert idx[0] == 30 and idx[-1] == 60
-    assert len(select_indices(1000, 30.0, FramesConfig())) == 300  # the documented default for long clips
-    assert select_indices(200, 30.0, FramesConfig()) == list(range(200))
+    assert select_indices(1000, 30.0, FramesConfig()) == list(range(1000))  # every frame by default
+    assert len(select_indices(1000, 30.0, FramesConfig(all_frames=False))) == 300  # only the keyframes
+    assert select_indices(200, 30.0, FramesConfig(all_frames=False)) == list(range(200))
+
+
+def test_long_clips_keep_every_frame_with_keyframes_spread_uniformly(tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(40):  # a texture that moves by 3 px a frame, so no frame is a repeat
+        img = np.random.default_rng(0).integers(0, 255, (96, 400, 3), np.uint8)[:, 3 * k:3 * k + 160]
+        cv2.imwrite(str(folder / f"{k:03d}.png"), np.ascontiguousarray(img))
+    fr, _ = run(folder, tmp_path / "work", FramesConfig(long_clip_frames=10), progress=False)
+    assert [f.source_index for f in fr.frames] == [0, 4, 9, 13, 17, 22, 26, 30, 35, 39]
+    assert len(fr.inbetween) == 30
+    every = sorted(fr.frames + fr.inbetween, key=lambda f: f.source_index)
+    assert [f.source_index for f in every] == list(range(40))
+    assert [f.name for f in every] == sorted(f.name for f in every)  # names follow time
+    assert all(fr.inbetween_path(f.name).is_file() and not fr.sfm_path(f.name).exists() for f in fr.inbetween)
+    assert type(fr).load(fr.root).inbetween == fr.inbetween
 
 
 def test_depth_size_keeps_aspect_and_multiple_of_64():

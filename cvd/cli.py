@@ -552,7 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("frames")
     g.add_argument("--fps", type=float, default=None, help="resample the clip to this frame rate")
     g.add_argument("--max-frames", type=int, default=None, help="keep at most N frames, uniformly spaced "
-                   "(default: all of a clip of up to 300 frames, else 300)")
+                   "(default: every frame; at most frames.long_clip_frames of them are keyframes)")
     g.add_argument("--start", type=float, default=None, help="first second of the clip to use")
     g.add_argument("--end", type=float, default=None, help="last second of the clip to use")
     g.add_argument("--sfm-long-side", type=int, default=None, help=f"long side of SfM images, never upscaled (default: {d('sfm_long_side')})")

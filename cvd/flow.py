@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .cache import StageDir, fingerprint
+from .cache import Stage
 from .device import cpu_threads
 from .errors import CvdError, check_settings
 from .result import read_json, write_json_atomic
@@ -319,12 +319,13 @@ def _drop_moving(root: Path, i: int, j: int, moving: list[np.ndarray]) -> tuple[
 def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: FlowConfig, upstream_key: str,
         progress: bool = True, threads: int = 0) -> tuple[FlowStore, str]:
     """Run (or reuse) the flow stage; pairs are computed ``threads`` at a time (0: one per core)."""
-    cfg.validate()
-    stage = StageDir(work, "flow")
-    key = fingerprint("flow", cfg, upstream_key)
-    if stage.is_done(key):
-        return FlowStore(stage.path), key
-    root = stage.begin()
+    stage = Stage(work, "flow", cfg, upstream_key)
+    return stage.run(lambda root: compute_flow(rec, pairs, cfg, root, progress, threads), FlowStore)
+
+
+def compute_flow(rec: Reconstruction, pairs: list[tuple[int, int]], cfg: FlowConfig, root: Path, progress: bool,
+                 threads: int) -> dict:
+    """Flow and masks of every pair into ``root`` (pair files and ``index.json``); returns the summary."""
     frames = rec.cameras.frames
     size = (rec.cameras.width, rec.cameras.height)
     use_fallback = cfg.fallback == "deepflow" and cfg.method != "deepflow"
@@ -391,11 +392,9 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
     write_json_atomic(root / "index.json", {"pairs": pairs, "valid_fraction": fractions,
                                             "epipolar_agreement": agreement})
     mean_valid = float(np.mean(fractions)) if fractions else 0.0
-    store = FlowStore(root)
-    stage.finish(key, {"pairs": len(pairs), "mean_valid_fraction": mean_valid,
-                       "pose_confidence": store.pose_confidence(frames),
-                       "moving_fraction": float(np.mean([m.mean() for m in moving])) if moving else 0.0,
-                       "repaired_pairs": int(sum(r > 0 for r in repaired)),
-                       "repaired_fraction": float(np.mean(repaired)) if repaired else 0.0,  # of adjacent pairs
-                       "bytes": int(sum(p.stat().st_size for p in root.glob("*.npz")))})
-    return store, key
+    return {"pairs": len(pairs), "mean_valid_fraction": mean_valid,
+            "pose_confidence": FlowStore(root).pose_confidence(frames),
+            "moving_fraction": float(np.mean([m.mean() for m in moving])) if moving else 0.0,
+            "repaired_pairs": int(sum(r > 0 for r in repaired)),
+            "repaired_fraction": float(np.mean(repaired)) if repaired else 0.0,  # of adjacent pairs
+            "bytes": int(sum(p.stat().st_size for p in root.glob("*.npz")))}

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .cache import StageDir, fingerprint
+from .cache import Stage, fingerprint
 from .errors import CvdError, check_settings
 from .result import frame_name, read_json, write_json_atomic
 
@@ -424,15 +424,16 @@ def input_fingerprint(path: Path) -> str:
 
 def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) -> tuple[Frames, str]:
     """Run (or reuse) the frames stage; returns the frames and the stage key."""
-    cfg.validate()
     input_path = Path(input_path)
     source = FrameSource(input_path, cfg.folder_fps)
-    stage = StageDir(work, "frames")
     # the decoder is part of the key: PyAV and OpenCV differ in timestamps and (slightly) in pixels
-    key = fingerprint("frames", cfg, input_fingerprint(input_path), *([source.decoder] if source.files is None else []))
-    if stage.is_done(key):
-        return Frames.load(stage.path), key
-    root = stage.begin()
+    stage = Stage(work, "frames", cfg, inputs={"input": input_fingerprint(input_path), "decoder": source.decoder})
+    return stage.run(lambda root: extract_frames(source, cfg, root, progress), Frames.load)
+
+
+def extract_frames(source: FrameSource, cfg: FramesConfig, root: Path, progress: bool) -> dict:
+    """Read the selected frames of ``source``, drop repeats, write both resolutions and ``frames.json``
+    into ``root``; returns the summary."""
     (root / "sfm").mkdir()
     (root / "depth").mkdir()
     indices = select_indices(source.count, source.fps, cfg, source.timestamps)
@@ -459,14 +460,12 @@ def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) 
         kept.append(FrameInfo(name, i, round(source.timestamp(i), 6)))
         names.append(source.source_name(i))
     if len(kept) < cfg.min_frames:
-        raise CvdError(f"only {len(kept)} usable frame(s) in {input_path}, at least {cfg.min_frames} needed",
+        raise CvdError(f"only {len(kept)} usable frame(s) in {source.path}, at least {cfg.min_frames} needed",
                        hint="the clip is too short or its frames are identical")
-    frames = Frames(root, kept, sizes[0], sizes[1], sizes[2], names)
     write_json_atomic(root / "frames.json", {
         "frames": [f.__dict__ for f in kept], "input_size": sizes[0], "sfm_size": sizes[1],
         "depth_size": sizes[2], "source_names": names, "source_fps": source.fps, "source_frames": source.count,
         "decoder": source.decoder,
     })
-    stage.finish(key, {"frames": len(kept), "selected": len(indices), "duplicates_dropped": len(indices) - len(kept),
-                       "input_size": sizes[0], "sfm_size": sizes[1], "depth_size": sizes[2]})
-    return frames, key
+    return {"frames": len(kept), "selected": len(indices), "duplicates_dropped": len(indices) - len(kept),
+            "input_size": sizes[0], "sfm_size": sizes[1], "depth_size": sizes[2]}

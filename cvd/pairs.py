@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cache import StageDir, fingerprint
+from .cache import Stage
 from .errors import check_settings
 from .result import read_json, write_json_atomic
 from .sfm import Reconstruction
@@ -52,12 +52,16 @@ def overlap_ratio(points_i: np.ndarray, points_j: np.ndarray) -> float:
 
 def run(rec: Reconstruction, work: Path, cfg: PairsConfig, upstream_key: str) -> tuple[list[tuple[int, int]], str]:
     """Run (or reuse) the pairs stage; returns the kept pairs (indices into rec.cameras.frames)."""
-    cfg.validate()
-    stage = StageDir(work, "pairs")
-    key = fingerprint("pairs", cfg, upstream_key)
-    if stage.is_done(key):
-        return [tuple(p) for p in read_json(stage.path / "pairs.json", "pairs")["pairs"]], key
-    stage.begin()
+    return Stage(work, "pairs", cfg, upstream_key).run(lambda root: select_pairs(rec, cfg, root), load_pairs)
+
+
+def load_pairs(root: Path) -> list[tuple[int, int]]:
+    """The pairs the stage kept, from its folder."""
+    return [tuple(p) for p in read_json(root / "pairs.json", "pairs")["pairs"]]
+
+
+def select_pairs(rec: Reconstruction, cfg: PairsConfig, root: Path) -> dict:
+    """Keep the hierarchy's pairs that share enough sparse points; writes ``root/pairs.json``, returns the summary."""
     frames = rec.cameras.frames
     seen = [rec.points_seen_by(k) for k in range(len(frames))]
     candidates = hierarchical_pairs(len(frames), cfg.max_gap)
@@ -73,8 +77,6 @@ def run(rec: Reconstruction, work: Path, cfg: PairsConfig, upstream_key: str) ->
             r = float("nan")
         kept.append((i, j))
         ratios.append(r)
-    write_json_atomic(stage.path / "pairs.json", {"pairs": kept, "overlap": ratios})
+    write_json_atomic(root / "pairs.json", {"pairs": kept, "overlap": ratios})
     gaps = sorted({j - i for i, j in kept})
-    stage.finish(key, {"candidates": len(candidates), "pairs": len(kept), "per_frame": len(kept) / max(len(frames), 1),
-                       "gaps": gaps})
-    return kept, key
+    return {"candidates": len(candidates), "pairs": len(kept), "per_frame": len(kept) / max(len(frames), 1), "gaps": gaps}

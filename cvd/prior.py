@@ -7,7 +7,7 @@ Depth comes out in network units (median depth of an image about 1, see
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from . import frames as frames_stage
 from .device import select_device
-from .cache import StageDir, fingerprint
+from .cache import Stage
 from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .geometry import rescale_intrinsics
 from .models import build_prior, prior_class
@@ -163,15 +163,16 @@ def run(rec: Reconstruction, work: Path, cfg: PriorConfig, upstream_key: str, de
     The reconstruction keeps its units (median sparse-point depth 1); the
     network's output is multiplied by one clip-wide scale (see :func:`sfm_scale`).
     """
-    cfg.validate()
-    model, meta = load_prior(cfg.weights, device, cfg.name)
-    stage = StageDir(work, "prior")
+    model, _ = load_prior(cfg.weights, device, cfg.name)
     weights_sha = state_checksum(model.state_dict())
-    # the whole config, with the weights by their contents rather than their path
-    key = fingerprint("prior", replace(cfg, weights=None), weights_sha, upstream_key)
-    if stage.is_done(key):
-        return PriorDepth.load(stage.path), key
-    root = stage.begin()
+    # the weights count by their contents, not their path
+    stage = Stage(work, "prior", cfg, upstream_key, inputs={"weights": weights_sha})
+    weights = {"weights": str(cfg.weights or DEFAULT_WEIGHTS), "weights_sha256": weights_sha}
+    return stage.run(lambda root: {**predict_scaled_depth(model, rec, cfg, root, progress), **weights}, PriorDepth.load)
+
+
+def predict_scaled_depth(model: DepthNet, rec: Reconstruction, cfg: PriorConfig, root: Path, progress: bool) -> dict:
+    """The prior's depth of every frame in SfM units, written as ``root/depth.npy`` (N, H, W); returns the summary."""
     names = [f.name for f in rec.cameras.frames]
     depth = []
     for k in tqdm(range(0, len(names), cfg.batch_size), desc="prior", unit="batch", disable=not progress):
@@ -181,7 +182,4 @@ def run(rec: Reconstruction, work: Path, cfg: PriorConfig, upstream_key: str, de
     scale, per_frame = sfm_scale(depth, rec, cfg.min_points)
     np.save(root / "depth.npy", depth * scale)
     spread = np.nanstd(np.log(per_frame)) if np.isfinite(per_frame).sum() > 1 else 0.0
-    stage.finish(key, {"scale": scale, "frames_with_scale": int(np.isfinite(per_frame).sum()),
-                       "per_frame_scale_log_std": float(spread), "weights": str(cfg.weights or DEFAULT_WEIGHTS),
-                       "weights_sha256": weights_sha})
-    return PriorDepth.load(root), key
+    return {"scale": scale, "frames_with_scale": int(np.isfinite(per_frame).sum()), "per_frame_scale_log_std": float(spread)}

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cache import StageDir, fingerprint
+from .cache import Stage
 from .device import cpu_threads
 from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .frames import Frames
@@ -641,13 +641,13 @@ def _cut_path(breaks: list[int], frames: Frames, tried: dict, root: Path) -> Cvd
 
 def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: int = 0) -> tuple[Reconstruction, str]:
     """Run (or reuse) the SfM stage on the frames stage's output; threads: 0 = all cores."""
-    cfg.validate()
+    stage = Stage(work, "sfm", cfg, upstream_key)
     check_intrinsics(cfg.intrinsics, frames.input_size)
-    stage = StageDir(work, "sfm")
-    key = fingerprint("sfm", cfg, upstream_key)
-    if stage.is_done(key):
-        return Reconstruction.load(stage.path), key
-    root = stage.begin()
+    return stage.run(lambda root: reconstruct(frames, cfg, root, threads), Reconstruction.load)
+
+
+def reconstruct(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> dict:
+    """Map the frames with COLMAP and write the reconstruction into ``root``; returns the summary."""
     logging.getLogger("pycolmap").setLevel(logging.WARNING)
     level = pycolmap.logging.minloglevel
     # COLMAP's INFO lines run to thousands per clip, and its one warning per run ("less than 50 % of
@@ -720,12 +720,10 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
     for p in root.glob("sparse_*"):
         shutil.rmtree(p)
     (root / "database.db").unlink(missing_ok=True)
-    summary = {
+    return {
         "mapper": mapper, **diagnostics, "frames": n, "registered": n_reg,
         "interpolated": int(sum(interpolated)), "pose_outliers": len(outliers), "dropped": n - len(keep), "points": int(len(xyz)),
         "path_breaks": [frames.frames[k].name for k in breaks], "cut_off": [frames.frames[k].name for k in cut_off],
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "camera_model": cam.model.name, "camera_params": [float(v) for v in cam.params], "scale_to_unit_median_depth": scale,
     }
-    stage.finish(key, summary)
-    return Reconstruction.load(root), key

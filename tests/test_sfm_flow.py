@@ -342,6 +342,27 @@ def test_stages_are_cached_and_rerun_on_change(room_run, tmp_path):
     assert record.stat().st_mtime_ns != before
 
 
+def test_a_stage_reuses_its_folder_for_the_same_config_and_reruns_on_a_change_of_any_field(room_run, tmp_path):
+    import dataclasses
+
+    from cvd import pairs
+    from cvd.sfm import Reconstruction
+
+    _, result = room_run
+    rec = Reconstruction.load(result.out / "work" / "sfm")
+    base = pairs.PairsConfig()
+    others = {"max_gap": 2, "min_overlap": 0.5}
+    assert set(others) == {f.name for f in dataclasses.fields(base)}
+    kept, key = pairs.run(rec, tmp_path, base, "upstream")
+    marker = tmp_path / "pairs" / "marker"
+    marker.touch()
+    assert pairs.run(rec, tmp_path, dataclasses.replace(base), "upstream") == (kept, key) and marker.exists()
+    for name, value in others.items():
+        marker.touch()
+        changed, other_key = pairs.run(rec, tmp_path, dataclasses.replace(base, **{name: value}), "upstream")
+        assert other_key != key and not marker.exists() and changed != kept, name
+
+
 def test_the_prior_stage_key_covers_its_whole_config_and_the_weights_contents(room_run, tmp_path):
     """Every setting of the prior stage invalidates its cache; the weights count by their contents,
     so the shipped weights under another path reuse it."""

@@ -190,32 +190,33 @@ LOW_POSE_CONFIDENCE = 0.5  # warn below this share of a frame's flow on its epip
 STEAL_NOTE = 0.05  # note the hypervisor's share of the CPU time above this (a shared cloud machine)
 
 
-def _focal_lines(focal: dict | None) -> list[str]:
-    """The camera's focal length, with a warning when the clip does not determine it."""
+def _focal_lines(focal) -> list[str]:
+    """The camera's focal length (a :class:`cvd.sfm.FocalCheck`), with a warning when the clip does not determine it."""
     if not focal:
         return []
-    lines = [f"  focal       {focal['px']:.0f} px ({'from --intrinsics' if focal['source'] == 'given' else focal['source']})"]
-    if not focal["determined"]:
-        used = (f"used the {focal['px']:.0f} px of the field-of-view guess instead of SfM's {focal['sfm_px']:.0f} px"
-                if focal["source"] == "field of view" else f"kept SfM's {focal['sfm_px']:.0f} px")
+    lines = [f"  focal       {focal.px:.0f} px ({'from --intrinsics' if focal.source == 'given' else focal.source})"]
+    if not focal.determined:
+        used = (f"used the {focal.px:.0f} px of the field-of-view guess instead of SfM's {focal.sfm_px:.0f} px"
+                if focal.source == "field of view" else f"kept SfM's {focal.sfm_px:.0f} px")
         lines.append(f"  warning     the clip does not pin down the focal length (9 in 10 of its points are seen from "
-                     f"directions under {focal['parallax_deg']:.1f} deg apart); {used}. A wrong focal length distorts "
+                     f"directions under {focal.parallax_deg:.1f} deg apart); {used}. A wrong focal length distorts "
                      "depth and shape: pass --intrinsics fx,fy,cx,cy (or --fov DEG) if you know the camera")
     return lines
 
 
-def _cut_path_lines(sfm: dict) -> list[str]:
-    """A warning when SfM's path was in pieces and frames off its longest piece were dropped."""
-    if not sfm.get("cut_off"):
+def _cut_path_lines(sfm) -> list[str]:
+    """A warning when the SfM path (:class:`cvd.report.SfmSummary`) was in pieces and the frames off
+    its longest piece were dropped."""
+    if not sfm.cut_off:
         return []
-    cut = sfm["cut_off"]
-    return [f"  warning     the camera path jumps at frame(s) {', '.join(sfm['path_breaks'])} with every mapper "
+    cut = sfm.cut_off
+    return [f"  warning     the camera path jumps at frame(s) {', '.join(sfm.path_breaks)} with every mapper "
             f"tried: kept its longest piece and dropped the {len(cut)} frame(s) off it ({cut[0]} ... {cut[-1]})"]
 
 
-def _pose_confidence_lines(confidence: dict | None) -> list[str]:
+def _pose_confidence_lines(confidence: dict[str, float | None]) -> list[str]:
     """A warning naming the frames whose flow mostly leaves their poses' epipolar lines."""
-    low = sorted((c, name) for name, c in (confidence or {}).items() if c is not None and c < LOW_POSE_CONFIDENCE)
+    low = sorted((c, name) for name, c in confidence.items() if c is not None and c < LOW_POSE_CONFIDENCE)
     if not low:
         return []
     named = ", ".join(f"{name} ({100 * c:.0f} %)" for c, name in low[:5]) + (" ..." if len(low) > 5 else "")
@@ -224,48 +225,54 @@ def _pose_confidence_lines(confidence: dict | None) -> list[str]:
             "rests more on the prior"]
 
 
-def _machine_lines(machine: dict | None, training_dtype: str | None) -> list[str]:
-    """What the times were measured on: device, CPU instruction set, training precision."""
+def _finetune_lines(ft) -> list[str]:
+    """Pairs used, warm-start warnings and losses of the fine-tuning (a :class:`cvd.report.FinetuneSummary`)."""
+    lines = [f"  pairs       {ft.pairs} used ({ft.epoch_pairs} of them in the epochs), "
+             f"{ft.pairs_dropped} dropped (too little valid flow)"]
+    warm = ft.warm_start
+    if warm and warm.triangulated_fraction < LOW_TRIANGULATED:
+        lines.append(f"  warning     only {100 * warm.triangulated_fraction:.0f} % of the pixels could be triangulated "
+                     "from the flow (little parallax or mostly moving content); the depth elsewhere rests on the prior")
+    if warm and warm.restarts:
+        lines.append(f"  note        the warm-start loss climbed; it went back to its best state {warm.restarts} time(s) "
+                     f"and finished at {warm.lr_scale:.2g}x the learning rate")
+    a, b = ft.initial, ft.final
+    lines.append(f"  loss        {a.total:.4f} (prior) -> {b.total:.4f} (spatial {a.spatial:.3f} -> {b.spatial:.3f} px, "
+                 f"disparity {a.disparity:.3f} -> {b.disparity:.3f})")
+    return lines
+
+
+def _machine_lines(machine, training_dtype: str | None) -> list[str]:
+    """What the times were measured on (a :class:`cvd.report.MachineSummary`): device, CPU instruction set,
+    training precision."""
     if not machine:
         return []
-    where = machine.get("gpu") or f"{machine['cpu']} ({machine['instruction_set']}, {machine['threads']} threads)"
-    return [f"  machine     {machine['device']}: {where}" + (f", fine-tuned in {training_dtype}" if training_dtype else "")]
+    where = machine.gpu or f"{machine.cpu} ({machine.instruction_set}, {machine.threads} threads)"
+    return [f"  machine     {machine.device}: {where}" + (f", fine-tuned in {training_dtype}" if training_dtype else "")]
 
 
-def summary_text(r: dict, out: Path) -> str:
-    """The one-screen summary printed at the end of ``cvd process``."""
-    st = r["stages"]
-    lines = [f"cvd process: {r['status']}" + (f" (stopped after '{r['stopped_after']}')" if r["stopped_after"] else "")
-             + f" in {r['total_seconds']:.1f} s"]
-    if "sfm" in st:
-        lines.append(f"  frames      {st['frames']['frames']} at {st['frames']['depth_size'][0]}x{st['frames']['depth_size'][1]}, "
-                     f"registered {st['sfm']['registered']}, sparse points {st['sfm']['points']}")
-        lines += _focal_lines(st["sfm"].get("focal"))
-        lines += _cut_path_lines(st["sfm"])
-    if "flow" in st:
-        lines += _pose_confidence_lines(st["flow"].get("pose_confidence"))
-    if "finetune" in st:
-        ft = st["finetune"]
-        lines.append(f"  pairs       {ft['pairs']} used ({ft['epoch_pairs']} of them in the epochs), "
-                     f"{ft['pairs_dropped']} dropped (too little valid flow)")
-        warm = [h for h in ft["history"] if h["phase"] == "warm_start"]
-        if warm and warm[0]["triangulated_fraction"] < LOW_TRIANGULATED:
-            lines.append(f"  warning     only {100 * warm[0]['triangulated_fraction']:.0f} % of the pixels could be triangulated "
-                         "from the flow (little parallax or mostly moving content); the depth elsewhere rests on the prior")
-        if warm and warm[0].get("restarts"):
-            lines.append(f"  note        the warm-start loss climbed; it went back to its best state {warm[0]['restarts']} time(s) "
-                         f"and finished at {warm[0]['lr_scale']:.2g}x the learning rate")
-        lines.append(f"  loss        {ft['initial']['total']:.4f} (prior) -> {ft['final']['total']:.4f} "
-                     f"(spatial {ft['initial']['spatial']:.3f} -> {ft['final']['spatial']:.3f} px, "
-                     f"disparity {ft['initial']['disparity']:.3f} -> {ft['final']['disparity']:.3f})")
-    lines.append("  seconds     " + ", ".join(f"{k} {v:.1f}" for k, v in r["seconds"].items())
-                 + f"; peak memory {max(r['peak_rss_mb'].values()):.0f} MB")
-    lines += _machine_lines(r.get("machine"), st.get("finetune", {}).get("training_dtype"))
-    if r.get("cpu_steal_share", 0) > STEAL_NOTE:
-        lines.append(f"  note        the hypervisor gave {100 * r['cpu_steal_share']:.0f} % of this machine's CPU time to "
+def summary_text(report: dict, out: Path) -> str:
+    """The one-screen summary printed at the end of ``cvd process``, from its report (see :class:`cvd.report.RunSummary`)."""
+    from .report import RunSummary
+
+    r = RunSummary.from_report(report)
+    lines = [f"cvd process: {r.status}" + (f" (stopped after '{r.stopped_after}')" if r.stopped_after else "")
+             + f" in {r.total_seconds:.1f} s"]
+    if r.sfm:
+        lines.append(f"  frames      {r.frames} at {r.depth_size[0]}x{r.depth_size[1]}, "
+                     f"registered {r.sfm.registered}, sparse points {r.sfm.points}")
+        lines += _focal_lines(r.sfm.focal) + _cut_path_lines(r.sfm)
+    if r.pose_confidence is not None:
+        lines += _pose_confidence_lines(r.pose_confidence)
+    if r.finetune:
+        lines += _finetune_lines(r.finetune)
+    lines.append("  seconds     " + ", ".join(f"{k} {v:.1f}" for k, v in r.seconds.items())
+                 + f"; peak memory {r.peak_rss_mb:.0f} MB")
+    lines += _machine_lines(r.machine, r.finetune.training_dtype if r.finetune else None)
+    if r.cpu_steal_share > STEAL_NOTE:
+        lines.append(f"  note        the hypervisor gave {100 * r.cpu_steal_share:.0f} % of this machine's CPU time to "
                      "others during the run, so these times are longer than the work needs")
-    files = r.get("outputs", {"frames": "frames/", "cameras": "cameras.json"})
-    lines.append(f"  results     {out}/: " + ", ".join(files.values()) + ", report.json")
+    lines.append(f"  results     {out}/: " + ", ".join(r.outputs) + ", report.json")
     return "\n".join(lines)
 
 

@@ -88,6 +88,31 @@ def test_summary_counts_pairs_and_warns_when_little_can_be_triangulated_or_the_c
     assert "hypervisor gave 30 % of this machine's CPU time" in summary_text(report, Path("out"))
 
 
+ROOM_SUMMARY = """\
+cvd process: complete in 140.3 s
+  frames      12 at 320x180, registered 12, sparse points 972
+  focal       272 px (sfm)
+  pairs       26 used (15 of them in the epochs), 0 dropped (too little valid flow)
+  loss        0.5593 (prior) -> 0.0848 (spatial 0.385 -> 0.042 px, disparity 1.746 -> 0.426)
+  seconds     frames 0.1, sfm 3.4, pairs 0.0, flow 0.7, prior 0.7, finetune 134.9, export 0.5; peak memory 860 MB
+  machine     cpu: AMD EPYC (AVX2, 2 threads), fine-tuned in float32
+  results     out/: frames/, depth/, depth_vis/, depth.mp4, pointcloud.ply, cameras.json, report.json"""
+
+
+def test_the_summary_of_a_real_report():
+    """report.json of a 12-frame rendered room through the default preset, and the summary cvd printed for it."""
+    from pathlib import Path
+
+    from cvd.cli import summary_text
+    from cvd.report import RunSummary
+
+    report = json.loads((Path(__file__).parent / "data" / "room_report.json").read_text())
+    assert summary_text(report, Path("out")) == ROOM_SUMMARY
+    summary = RunSummary.from_report(report)
+    assert summary.depth_size == (320, 180) and summary.sfm.focal.determined and summary.finetune.warm_start.restarts == 0
+    assert summary.finetune.final.total == report["stages"]["finetune"]["final"]["total"]
+
+
 def test_every_process_option_shows_the_default_presets_value():
     """The help texts' defaults are read from the default preset, so they cannot drift from it."""
     from cvd.cli import PROCESS_OPTIONS, build_parser, default_setting

@@ -351,7 +351,7 @@ def test_a_stage_reuses_its_folder_for_the_same_config_and_reruns_on_a_change_of
     _, result = room_run
     rec = Reconstruction.load(result.out / "work" / "sfm")
     base = pairs.PairsConfig()
-    others = {"max_gap": 2, "min_overlap": 0.5}
+    others = {"max_gap": 2, "min_overlap": 0.8}
     assert set(others) == {f.name for f in dataclasses.fields(base)}
     kept, key = pairs.run(rec, tmp_path, base, "upstream")
     marker = tmp_path / "pairs" / "marker"

@@ -192,11 +192,12 @@ class FinetuneResult:
 
     depth: np.ndarray
     summary: dict
+    weights_path: Path  # the fine-tuned network
 
     @classmethod
     def load(cls, root: Path) -> "FinetuneResult":
         summary = read_json(root / "stage.json", "stage record")["summary"]
-        return cls(np.load(root / "depth.npy"), summary)
+        return cls(np.load(root / "depth.npy"), summary, root / "weights.safetensors")
 
 
 def frame_images(rec: Reconstruction, size: tuple[int, int]) -> torch.Tensor:
@@ -915,4 +916,4 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
                "flow_residual_px": round(residual, 3), "edge_picked": edge_picked, "fused_views": fused_views,
                "resumed": resumed is not None, "training_dtype": "bfloat16" if dtype == torch.bfloat16 else "float32"}
     stage.finish(key, summary)
-    return FinetuneResult(depth, summary), key
+    return FinetuneResult(depth, summary, stage.path / "weights.safetensors"), key

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .cache import StageDir, fingerprint
+from .cache import Stage
 from .errors import check_settings
 from .finetune import FinetuneConfig, FinetuneResult, fuse_views, network_depth, sharpen_depth_edges, working_size
 from .flow import FlowConfig, flow_estimator, forward_backward_mask, match_exposure
@@ -130,12 +130,16 @@ def run(frames: Frames, rec: Reconstruction, tuned: FinetuneResult, prior: Prior
         cfg: InbetweenConfig, finetune_cfg: FinetuneConfig, prior_cfg: PriorConfig, flow_cfg: FlowConfig,
         upstream_key: str, device: torch.device, progress: bool = True) -> tuple[Inbetween, str]:
     """Run (or reuse) the stage: pose, depth and prior depth for each of ``frames.inbetween``."""
-    cfg.validate()
-    stage = StageDir(work, "inbetween")
-    key = fingerprint("inbetween", cfg, upstream_key)
-    if stage.is_done(key):
-        return Inbetween.load(stage.path), key
-    root = stage.begin()
+    stage = Stage(work, "inbetween", cfg, upstream_key)
+    return stage.run(lambda root: place_frames(frames, rec, tuned, prior, root, cfg, finetune_cfg, prior_cfg, flow_cfg,
+                                               device, progress), Inbetween.load)
+
+
+def place_frames(frames: Frames, rec: Reconstruction, tuned: FinetuneResult, prior: PriorDepth, root: Path,
+                 cfg: InbetweenConfig, finetune_cfg: FinetuneConfig, prior_cfg: PriorConfig, flow_cfg: FlowConfig,
+                 device: torch.device, progress: bool) -> dict:
+    """Write each in-between frame's undistorted image, depth, prior depth and camera into ``root``;
+    returns the summary."""
     for sub in ("depth", "prior", "images"):
         (root / sub).mkdir()
     cams = rec.cameras
@@ -144,7 +148,7 @@ def run(frames: Frames, rec: Reconstruction, tuned: FinetuneResult, prior: Prior
     undistort = undistorter(K, np.asarray(rec.summary.get("distortion", np.zeros(5))), (W, H))
     key_times = [f.timestamp for f in cams.frames]
     size = working_size((W, H), finetune_cfg.resolution)
-    model, _ = load_prior(work / "finetune" / "weights.safetensors", device, prior_cfg.name)
+    model, _ = load_prior(tuned.weights_path, device, prior_cfg.name)
     prior_model, _ = load_prior(prior_cfg.weights, device, prior_cfg.name)
     estimate = flow_estimator(flow_cfg)
     key_grey = {}
@@ -166,17 +170,16 @@ def run(frames: Frames, rec: Reconstruction, tuned: FinetuneResult, prior: Prior
         with torch.no_grad():
             own = sharpen_depth_edges(network_depth(model, _network_input(rgb, size, device), prior.scale).float().cpu(),
                                       (H, W), finetune_cfg.edge_steepness)[0]
-        np.save(root / "depth" / f"{info.name}.npy", _fused(own, camera, [cams.frames[k] for k in sorted({a, b})],
-                                                           [tuned.depth[k] for k in sorted({a, b})], finetune_cfg))
+        around = sorted({a, b})
+        np.save(root / "depth" / f"{info.name}.npy",
+                _fused(own, camera, [cams.frames[k] for k in around], [tuned.depth[k] for k in around], finetune_cfg))
         prior_depth = prior.scale * predict_depth(prior_model, [rgb])[0]
         np.save(root / "prior" / f"{info.name}.npy", prior_depth.astype(np.float16))
         out.append(camera)
     write_json_atomic(root / "cameras.json", Cameras(W, H, cams.units, out).to_json())
     registered = sum(c.registered for c in out)
-    summary = {"frames": len(out), "registered": registered, "interpolated": len(out) - registered,
-               "median_inlier_share": round(float(np.median(shares)), 3) if shares else None}
-    stage.finish(key, summary)
-    return Inbetween.load(root), key
+    return {"frames": len(out), "registered": registered, "interpolated": len(out) - registered,
+            "median_inlier_share": round(float(np.median(shares)), 3) if shares else None}
 
 
 def _fused(own: torch.Tensor, camera: FrameCamera, key_cams: list[FrameCamera], key_depth: list[np.ndarray],

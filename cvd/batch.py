@@ -23,6 +23,7 @@ from pathlib import Path, PurePosixPath
 
 from .errors import CvdError
 from .frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES
+from .progress import progress_bar
 from .result import ResultFolder, read_json, write_json_atomic
 
 SAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]")
@@ -268,8 +269,8 @@ def run_batch(in_dir: Path, out_dir: Path, cfg: BatchConfig, progress: bool = Tr
     todo, statuses = _plan(out_dir, clips, cfg, config_hash)
     write_summary(out_dir, clips, statuses, skipped_inputs)
 
-    from tqdm import tqdm
-    bar = tqdm(total=len(clips), initial=len(clips) - len(todo), unit="clip", desc="cvd batch", disable=not progress)
+    bar = progress_bar(None, progress, total=len(clips), initial=len(clips) - len(todo), unit="clip",
+                       desc="cvd batch")
 
     def done(clip: Clip, status: dict) -> None:
         statuses[clip.output] = status

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import functools
+import logging
 import os
 import sys
 from pathlib import Path
@@ -12,6 +12,7 @@ from . import __version__
 from .cache import STAGES
 from .errors import EXIT_USAGE, CvdError
 from .models import PRIORS
+from .settings import plain_text, setting
 
 
 class _Parser(argparse.ArgumentParser):
@@ -269,19 +270,17 @@ def summary_text(r: dict, out: Path) -> str:
     return "\n".join(lines)
 
 
-@functools.lru_cache(maxsize=1)
-def _default_preset():
-    from .pipeline import load_preset
+def _add_setting_option(group, option: str, **kwargs) -> None:
+    """``--OPTION`` for the setting ``PROCESS_OPTIONS[option]``; its help is the field's docstring and default."""
+    from .pipeline import ProcessConfig
 
-    return load_preset("default")
-
-
-def default_setting(option: str, name: str | None = None):
-    """The ``default`` preset's value of a ``cvd process`` option (a :data:`PROCESS_OPTIONS` key),
-    or of setting ``name`` of section ``option``: the help texts' defaults come from here."""
-    config = _default_preset()  # read once, not once per help text
-    section, name = (option, name) if name else PROCESS_OPTIONS[option]
-    return getattr(getattr(config, section) if section else config, name)
+    section, name = PROCESS_OPTIONS[option]
+    field = setting(ProcessConfig(), section, name)
+    key = f"{section}.{name}" if section else name
+    value = format(field.default, "g") if isinstance(field.default, float) else field.default
+    shown = "" if field.default is None else f"default: {value}; "  # a None default is explained in the doc
+    group.add_argument("--" + option.replace("_", "-"), default=None, help=f"{plain_text(field.doc)} ({shown}{key})",
+                       **kwargs)
 
 
 def _add_config_options(p: argparse.ArgumentParser) -> None:
@@ -403,10 +402,26 @@ def _cmd_presets(args) -> int:
     return 0
 
 
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def configure_logging(level: str) -> None:
+    """The ``cvd`` logger's messages at ``level`` and above, one short line each on stderr."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", datefmt="%H:%M:%S"))
+    logger = logging.getLogger("cvd")
+    logger.handlers[:] = [handler]  # main() may run more than once in a process (tests, notebooks)
+    logger.setLevel(level.upper())
+    logger.propagate = False
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="cvd", description="Consistent video depth: flicker-free depth maps and point clouds from hand-held clips.")
     parser.add_argument("--version", action="version", version=f"cvd {__version__}")
     parser.add_argument("--debug", action="store_true", help="show Python tracebacks on errors")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default="info",
+                        help="messages on stderr: stage starts and ends, and decisions such as fallbacks at info "
+                             "(default: info)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     p = sub.add_parser("synth", help="render a synthetic hand-held clip with exact depth and poses",
@@ -535,71 +550,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=Path, help="video file (mp4, mov, avi, mkv, webm) or folder of jpg/png images")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_config_options(p)
-    d = default_setting  # each option's default is the default preset's, read from it
+    s = _add_setting_option
     p.add_argument("--stop-after", choices=list(STAGES), default=None, help="last stage to run (default: all)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
     p.add_argument("--resume", action="store_true",
                    help="reuse the cached stages of an existing --out and continue an interrupted fine-tuning")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
-                   help=f"where the networks run; auto = CUDA when present (default: {d('device')})")
-    p.add_argument("--threads", type=int, default=None,
-                   help="CPU threads for torch, OpenCV and COLMAP (its incremental mapper always uses one), "
-                        f"0 = all (default: {d('threads')})")
-    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default=None,
-                   help="number format of the fine-tuning passes; auto = bfloat16 where the CPU (AMX, AVX512-BF16) "
-                        "or GPU computes it natively, else float32; depth is always written in float32 "
-                        f"(default: {d('precision')}; paper: fp32)")
+    s(p, "device", choices=["auto", "cpu", "cuda"])
+    s(p, "threads", type=int)
+    s(p, "precision", choices=["auto", "fp32", "bf16"])
     g = p.add_argument_group("frames")
-    g.add_argument("--fps", type=float, default=None, help="resample the clip to this frame rate")
-    g.add_argument("--max-frames", type=int, default=None, help="keep at most N frames, uniformly spaced "
-                   "(default: all of a clip of up to 300 frames, else 300)")
-    g.add_argument("--start", type=float, default=None, help="first second of the clip to use")
-    g.add_argument("--end", type=float, default=None, help="last second of the clip to use")
-    g.add_argument("--sfm-long-side", type=int, default=None, help=f"long side of SfM images, never upscaled (default: {d('sfm_long_side')})")
-    g.add_argument("--depth-long-side", type=int, default=None, help=f"long side of depth maps, a multiple of 64 (default: {d('depth_long_side')})")
+    s(g, "fps", type=float)
+    s(g, "max_frames", type=int)
+    s(g, "start", type=float)
+    s(g, "end", type=float)
+    s(g, "sfm_long_side", type=int)
+    s(g, "depth_long_side", type=int)
     g = p.add_argument_group("structure from motion")
-    g.add_argument("--camera-model", default=None,
-                   choices=["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
-                   help="COLMAP camera model of the one shared camera; auto maps with SIMPLE_RADIAL and, where its "
-                        "distortion is implausible for the frame (docs/pipeline.md), with SIMPLE_PINHOLE too "
-                        f"(default: {d('camera_model')})")
-    g.add_argument("--intrinsics", type=_intrinsics, default=None, metavar="FX,FY,CX,CY",
-                   help="known pinhole intrinsics in input-frame pixels; kept fixed (the global mapper then runs first)")
-    g.add_argument("--fov", type=float, default=None, metavar="DEG",
-                   help="the camera's field of view across the long side of the frame: where SfM's focal length starts, "
-                        "and the focal length used when the clip has too little parallax to determine it (default: "
-                        f"{d('fov'):g}, typical of phone video; sfm.initial_fov)")
-    g.add_argument("--mapper", choices=["incremental", "global"], default=None,
-                   help="COLMAP mapper; the other one is tried when too few frames register or the camera path is "
-                        f"cut (default: {d('mapper')})")
-    g.add_argument("--matching", choices=["auto", "exhaustive", "sequential"], default=None,
-                   help="feature matching: all pairs, or a sliding window of frames; auto = exhaustive up to "
-                        f"{d('sfm', 'exhaustive_max_frames')} frames, else a window of {d('sfm', 'overlap')} "
-                        f"(default: {d('matching')})")
-    g.add_argument("--mask-dir", type=Path, default=None,
-                   help="masks named like the frames (black = ignore, e.g. moving people)")
+    s(g, "camera_model", choices=["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
+    s(g, "intrinsics", type=_intrinsics, metavar="FX,FY,CX,CY")
+    s(g, "fov", type=float, metavar="DEG")
+    s(g, "mapper", choices=["incremental", "global"])
+    s(g, "matching", choices=["auto", "exhaustive", "sequential"])
+    s(g, "mask_dir", type=Path)
     g = p.add_argument_group("pairs and flow")
-    g.add_argument("--max-gap", type=int, default=None, help="largest frame gap of a pair (default: clip length)")
-    g.add_argument("--flow-method", choices=["dis", "deepflow", "farneback"], default=None,
-                   help=f"optical flow (default: {d('flow_method')})")
-    g.add_argument("--dis-preset", choices=["ultrafast", "fast", "medium"], default=None,
-                   help=f"DIS preset (default: {d('dis_preset')})")
+    s(g, "max_gap", type=int)
+    s(g, "flow_method", choices=["dis", "deepflow", "farneback"])
+    s(g, "dis_preset", choices=["ultrafast", "fast", "medium"])
     g = p.add_argument_group("prior and fine-tuning")
-    g.add_argument("--prior", default=None, choices=list(PRIORS), help=f"prior architecture (default: {d('prior')})")
-    g.add_argument("--weights", type=Path, default=None,
-                   help="checkpoint of that prior (default: the weights shipped with cvd, pydnet only)")
-    g.add_argument("--epochs", type=int, default=None, help="geometric fine-tuning epochs over the pairs at least finetune.epoch_min_gap frames apart "
-                   f"(default: {d('epochs')})")
-    g.add_argument("--lr", type=float, default=None, help=f"fine-tuning learning rate (default: {d('lr'):g})")
-    g.add_argument("--resolution", type=float, default=None,
-                   help=f"fine-tuning resolution as a fraction of the depth resolution (default: {d('resolution'):g})")
-    g.add_argument("--warm-start-steps", type=int, default=None,
-                   help=f"steps fitting flow-triangulated depth before the epochs, 0 = off (default: {d('warm_start_steps')})")
+    s(g, "prior", choices=list(PRIORS))
+    s(g, "weights", type=Path)
+    s(g, "epochs", type=int)
+    s(g, "lr", type=float)
+    s(g, "resolution", type=float)
+    s(g, "warm_start_steps", type=int)
     g = p.add_argument_group("export")
-    g.add_argument("--max-depth", type=float, default=None,
-                   help="leave points farther than this out of the point cloud (SfM units; default: 95th percentile)")
-    g.add_argument("--voxel-size", type=float, default=None,
-                   help="point-cloud voxel size (SfM units; default: median depth / 256)")
+    s(g, "max_depth", type=float)
+    s(g, "voxel_size", type=float)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_process)
 
@@ -725,6 +711,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return EXIT_USAGE
+    configure_logging(args.log_level)
     try:
         code = args.func(args)
         sys.stdout.flush()  # a closed pipe shows here, inside the handlers below

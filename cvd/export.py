@@ -13,32 +13,36 @@ import cv2
 import numpy as np
 import open3d as o3d
 import torch
-from tqdm import tqdm
 
 from .errors import CvdError, check_settings
 from .geometry import transform_points, unproject
+from .progress import progress_bar
 from .result import Cameras, ResultFolder
 
 
 @dataclass
 class ExportConfig:
-    """vis_percentiles: inverse-depth percentiles mapped to the ends of the colour map;
-    video_fps: frame rate of depth.mp4 (None: the clip's own); point_stride: use
-    every n-th pixel of every frame_stride-th frame for the point cloud;
-    max_depth: drop points farther than this (SfM units; None: the clip's
-    ``max_depth_percentile``-th depth percentile); voxel_size: down-sampling
-    voxel (None: 1/256 of the median depth); outlier_neighbors / outlier_std:
-    Open3D statistical outlier removal (0 neighbours: off)."""
+    """The depth video's colours and the point cloud's sampling and filtering."""
 
     vis_percentiles: tuple[float, float] = (2.0, 98.0)
+    """Inverse-depth percentiles mapped to the ends of the colour map (one normalisation for the clip)."""
     video_fps: float | None = None
+    """Frame rate of depth.mp4 (None: the clip's own)."""
     point_stride: int = 2
+    """Every n-th pixel in x and y goes into the point cloud."""
     frame_stride: int = 1
+    """Every n-th frame goes into the point cloud."""
     max_depth: float | None = None
+    """Drop points farther than this, in SfM units (None: the clip's ``max_depth_percentile``-th depth
+    percentile)."""
     max_depth_percentile: float = 95.0
+    """Depth percentile that ``max_depth`` None stands for."""
     voxel_size: float | None = None
+    """Down-sampling voxel, in SfM units (None: 1/256 of the median depth)."""
     outlier_neighbors: int = 20
+    """Neighbours of Open3D's statistical outlier removal (0: off)."""
     outlier_std: float = 2.0
+    """Standard deviations beyond which the outlier removal drops a point."""
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
@@ -257,7 +261,7 @@ def run(result: ResultFolder, cameras: Cameras, images: list[np.ndarray], prior:
     vis_dir = result.root / "depth_vis"
     vis_dir.mkdir(parents=True, exist_ok=True)
     panels = []
-    for k, cam in enumerate(tqdm(cameras.frames, desc="export", unit="frame", disable=not progress)):
+    for k, cam in enumerate(progress_bar(cameras.frames, progress, desc="export", unit="frame")):
         result.write_depth(cam.name, final[k])
         vis = colorize(final[k], lo, hi)
         cv2.imwrite(str(vis_dir / f"{cam.name}.png"), cv2.cvtColor(vis, cv2.COLOR_RGB2BGR))

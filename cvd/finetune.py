@@ -51,92 +51,112 @@ TRAINABLE = ("all", "decoders")
 
 @dataclass
 class FinetuneConfig:
-    """epochs: passes over the kept pairs (0: warm start only); pairs_per_batch:
-    pairs per optimiser step (their frames share one forward pass); epoch_min_gap: the epochs
-    train on the kept pairs at least this many frames apart (1: all, as in the paper; see
-    :func:`epoch_pair_ids`); the loss evaluations in the report use all of them; resolution:
-    working size as a fraction of the depth resolution; train: "all" or
-    "decoders" (encoder frozen); lambda_disparity: weight of the disparity loss;
-    robust_px: scale of the robust penalty in pixels (0: plain losses, as in
-    the paper); min_valid_fraction: pairs with less valid flow are dropped;
-    warm_start_steps: steps fitting the triangulated depth before the epochs
-    (0: start from the prior); warm_start_steps_per_frame: at most this many steps per frame
-    of the clip (0: no such cap), a speed lever for short clips (see :func:`warm_start_step_count`);
-    warm_start_batch: frames per warm-start step;
-    warm_start_lr: peak Adam learning rate of the warm start (``lr`` is the epochs'; times the
-    prior's ``warm_start_lr_scale``, 1/3 for lapdepth-lite), reached
-    after a linear warm-up over the first tenth of the steps and decayed by a cosine to 5 %;
-    min_parallax_deg / min_views / max_spread / triangulation_max_gap: which
-    triangulated pixels are trusted (parallax per pair, estimates per pixel,
-    spread of their depths around the median, largest pair gap used); far_sigma_px: flow noise (pixels
-    of the flow) behind the far-field bound on untrusted pixels (0: off), which keeps them at least as
-    far as their flow allows (the least-squares inverse depth plus far_sigmas standard deviations),
-    up to far_max_ratio x the frame's median triangulated depth (see
-    :func:`far_field_bound`); fit_max_std: untrusted pixels whose least-squares inverse depth over
-    all their pairs (:func:`far_field_inverse_depth`) has a standard deviation below this share of
-    it take that depth as a trusted target (0: off); fill_lambda / fill_sigma_color: smoothness
-    and colour scale (0-255) of the image-guided fill of untrusted pixels from trusted ones
-    (:func:`guided_fill`; 0: the fitted prior alone); prior_weight: warm-start weight of untrusted pixels;
-    fuse_max_gap / fuse_tolerance / fuse_rounds: the written depth of each frame is averaged with
-    its neighbours' at gaps 1, 2, 4 ... up to fuse_max_gap frames, moved into it with the camera
-    poses, where they agree with it within fuse_tolerance (relative; :func:`fuse_views`; 0: off),
-    and that fuse_rounds times over, each round on the previous round's depth;
-    edge_steepness: sharpening of depth edges when the working-resolution depth is upsampled
-    (:func:`sharpen_depth_edges`; 0: plain bilinear);
-    edge_pick_gap / edge_pick_margin: after that, each depth-edge pixel takes its nearer or farther
-    neighbourhood's depth where that explains the colours of the frames 1, 2, 4 ... up to
-    edge_pick_gap before and after it better by this margin (:func:`pick_edge_depths`; 0: off);
-    anchor_weight: sparse-point anchor (log-depth L1 to the SfM points, 0: off);
-    smoothness_weight: edge-aware smoothness of disparity (0: off);
-    precision: number format of the training passes: "auto" (bfloat16 autocast where the
-    device computes it natively, see :func:`cvd.device.native_bf16`; float32 elsewhere), "bf16"
-    or "fp32" (evaluation and the written depth are always float32);
-    max_flow_residual_px: stop (exit 3) before training when the flow's median residual to the
-    SfM geometry exceeds this (:func:`pose_flow_residual`; a wrong reconstruction; 0: no check);
-    grad_clip: gradient-norm limit (0: off); diverge_factor: stop when an epoch's loss
-    exceeds this times the starting loss; max_saturated: stop when more than this share
-    of the depth sits at the network's bounds (the degenerate all-far solution, where the
-    disparity loss vanishes)."""
+    """Test-time training of the prior on the clip: a warm start on triangulated depth, epochs of the CVD
+    losses over the pairs, then post-processing of the written depth, with guards that stop a bad run."""
 
-    epochs: int = 3
-    lr: float = 1e-4
-    pairs_per_batch: int = 4
-    epoch_min_gap: int = 2
-    resolution: float = 0.34
-    train: str = "all"
-    lambda_disparity: float = 0.1
-    robust_px: float = 2.0
-    min_valid_fraction: float = 0.1
+    # warm start: fitting flow-triangulated depth before the epochs
     warm_start_steps: int = 1500
+    """Steps fitting the triangulated depth before the epochs (0: start from the prior)."""
     warm_start_steps_per_frame: int = 0
+    """At most this many warm-start steps per frame of the clip (0: no such cap), a speed lever for short
+    clips (see :func:`warm_start_step_count`)."""
     warm_start_batch: int = 2
+    """Frames per warm-start step."""
     warm_start_lr: float = 3e-3
+    """Peak Adam learning rate of the warm start (``lr`` is the epochs'; times the prior's
+    ``warm_start_lr_scale``, 1/3 for lapdepth-lite), reached after a linear warm-up over the first tenth
+    of the steps and decayed by a cosine to 5 %."""
     min_parallax_deg: float = 0.3
+    """Triangulated pixels are trusted only from pairs with at least this much parallax."""
     triangulation_max_gap: int = 8
+    """Largest pair gap used for triangulation."""
     min_views: int = 2
+    """Estimates a triangulated pixel needs, agreeing within ``max_spread``, to be trusted."""
     max_spread: float = 0.1
+    """Relative spread of those estimates' depths around their median within which they agree."""
     far_sigma_px: float = 0.2
+    """Flow noise (pixels of the flow) behind the far-field bound on untrusted pixels, which keeps them at
+    least as far as their flow allows (:func:`far_field_bound`; 0: off)."""
     far_sigmas: float = 2.0
+    """The far-field bound is the least-squares inverse depth plus this many standard deviations."""
     far_max_ratio: float = 20.0
+    """The far-field bound is capped at this multiple of the frame's median triangulated depth."""
     fit_max_std: float = 0.2
+    """Untrusted pixels whose least-squares inverse depth over all their pairs
+    (:func:`far_field_inverse_depth`) has a standard deviation below this share of it take that depth as
+    a trusted target (0: off)."""
     fill_lambda: float = 32.0
+    """Smoothness of the image-guided fill of untrusted pixels from trusted ones (:func:`guided_fill`; 0:
+    the fitted prior alone)."""
     fill_sigma_color: float = 8.0
+    """Colour scale (0-255) of that fill: pixels whose colours differ by much more do not share depth."""
     prior_weight: float = 0.1
-    fuse_max_gap: int = 16
-    fuse_tolerance: float = 0.15
-    fuse_rounds: int = 4
-    edge_steepness: float = 16.0
-    edge_pick_gap: int = 4
-    edge_pick_margin: float = 0.2
+    """Warm-start weight of untrusted pixels."""
+
+    # epochs and their objective (resolution, network, precision and seed hold for the warm start too)
+    epochs: int = 3
+    """Passes over the kept pairs (0: warm start only)."""
+    lr: float = 1e-4
+    """Adam learning rate of the epochs."""
+    pairs_per_batch: int = 4
+    """Pairs per optimiser step (their frames share one forward pass)."""
+    epoch_min_gap: int = 2
+    """The epochs train on the kept pairs at least this many frames apart (1: all, as in the paper; see
+    :func:`epoch_pair_ids`); the loss evaluations in the report use all of them."""
+    resolution: float = 0.34
+    """Working size as a fraction of the depth resolution."""
+    train: str = "all"
+    """"all", or "decoders" (encoder frozen)."""
     refine_channels: int = 16
+    """Width of the edge refiner trained with the network at the working resolution (0: none, the paper's
+    network)."""
+    lambda_disparity: float = 0.1
+    """Weight of the disparity loss."""
+    robust_px: float = 2.0
+    """Scale of the robust penalty in pixels (0: plain losses, as in the paper)."""
+    min_valid_fraction: float = 0.1
+    """Pairs with less valid flow are dropped."""
     anchor_weight: float = 0.0
+    """Sparse-point anchor: log-depth L1 to the SfM points (0: off)."""
     smoothness_weight: float = 0.0
+    """Edge-aware smoothness of disparity (0: off)."""
     precision: str = "auto"
-    grad_clip: float = 1.0
-    diverge_factor: float = 10.0
-    max_saturated: float = 0.5
-    max_flow_residual_px: float = 3.0
+    """Number format of the training passes: "auto" (bfloat16 autocast where the CPU (AMX, AVX512-BF16) or
+    GPU computes it natively, see :func:`cvd.device.native_bf16`; float32 elsewhere), "bf16" or "fp32"
+    (evaluation and the written depth are always float32)."""
     seed: int = 0
+    """Seed of the pair order and the initial state."""
+
+    # post-processing of the written depth
+    edge_steepness: float = 16.0
+    """Sharpening of depth edges when the working-resolution depth is upsampled
+    (:func:`sharpen_depth_edges`; 0: plain bilinear)."""
+    edge_pick_gap: int = 4
+    """After that, each depth-edge pixel takes its nearer or farther neighbourhood's depth where that
+    explains the colours of the frames 1, 2, 4 ... up to this many before and after it better
+    (:func:`pick_edge_depths`; 0: off)."""
+    edge_pick_margin: float = 0.2
+    """A nearer or farther depth replaces an edge pixel's own only where its colour difference is under
+    (1 - this) times the own depth's."""
+    fuse_max_gap: int = 16
+    """The written depth of each frame is averaged with its neighbours' at gaps 1, 2, 4 ... up to this
+    many frames, moved into it with the camera poses, where they agree (:func:`fuse_views`; 0: off)."""
+    fuse_tolerance: float = 0.15
+    """Relative depth difference up to which a neighbour's depth counts as the same surface in the fusion."""
+    fuse_rounds: int = 4
+    """Rounds of the fusion, each on the previous round's depth."""
+
+    # guards: checks that stop a run going wrong
+    max_flow_residual_px: float = 3.0
+    """Stop (exit 3) before training when the flow's median residual to the SfM geometry exceeds this
+    (:func:`pose_flow_residual`; a wrong reconstruction; 0: no check)."""
+    grad_clip: float = 1.0
+    """Gradient-norm limit (0: off)."""
+    diverge_factor: float = 10.0
+    """Stop (exit 3) when an epoch's loss exceeds this times the starting loss."""
+    max_saturated: float = 0.5
+    """Stop (exit 3) when more than this share of the depth sits at the network's bounds (the degenerate
+    all-far solution, where the disparity loss vanishes)."""
 
     def validate(self) -> None:
         if self.train not in TRAINABLE:

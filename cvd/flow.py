@@ -13,6 +13,7 @@ vectors fill it in (``fallback``). Stored as ``work/flow/IIIIII_JJJJJJ.npz``
 
 from __future__ import annotations
 
+import logging
 import threading
 from concurrent.futures import CancelledError, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -21,13 +22,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from .cache import StageDir, fingerprint
 from .device import cpu_threads
 from .errors import CvdError, check_settings
+from .progress import progress_bar
 from .result import read_json, write_json_atomic
 from .sfm import Reconstruction
+
+log = logging.getLogger(__name__)
 
 METHODS = ("dis", "deepflow", "farneback")
 FALLBACKS = ("none", "deepflow")
@@ -40,40 +43,45 @@ DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DI
 
 @dataclass
 class FlowConfig:
-    """method: "dis" (default), "deepflow" (cv2.optflow, slower, better at large
-    motion) or "farneback"; dis_preset: ultrafast | fast | medium; thresholds
-    in pixels at depth resolution; use_masks: also drop pixels that the user's
-    masks (``--mask-dir``) mark as moving; moving_per_frame: a pixel whose flow
-    passes the forward-backward check but leaves its epipolar line in any pair
-    of its frame is treated as moving in every pair of that frame (slow objects
-    stay within the threshold over one frame but not over several);
-    fallback: "deepflow" or "none" -- where the main method's flow of two
-    adjacent frames fails the forward-backward check over a connected region of
-    at least ``fallback_min_area`` of the frame (a near object with repetitive
-    texture, not a thin occlusion strip), DeepFlow is run on the pair at half
-    resolution and its vectors replace the failed ones where they pass a
-    stricter check themselves (off when method is "deepflow" already);
-    photometric_max / photometric_rel: a vector is also dropped where the 5x5 mean grey-level
-    difference (0-255) between its pixel and where it lands reaches photometric_max or
-    photometric_rel times that difference's median over the pair direction's vectors that pass
-    the forward-backward check, whichever is larger (:func:`photometric_mask`; at a depth edge
-    the flow of the nearer surface spills onto the farther one, agrees with itself both ways and
-    lands on other texture; 0: off); match_exposure: scale the second frame's grey levels to the
-    first's mean before the flow (:func:`match_exposure`; auto exposure changes the gain between
-    frames, which brightness constancy reads as motion)."""
+    """Optical flow of every pair and the checks that drop its wrong vectors; pixel thresholds are at
+    depth resolution."""
 
     method: str = "dis"
+    """"dis", "deepflow" (cv2.optflow, slower, better at large motion) or "farneback"."""
     dis_preset: str = "medium"
+    """DIS preset: ultrafast | fast | medium."""
     fallback: str = "deepflow"
+    """"deepflow" or "none": where the main method's flow of two adjacent frames fails the
+    forward-backward check over a connected region of at least ``fallback_min_area`` of the frame (a near
+    object with repetitive texture, not a thin occlusion strip), DeepFlow is run on the pair at half
+    resolution and its vectors replace the failed ones where they pass a stricter check themselves (off
+    when method is "deepflow" already)."""
     fallback_min_area: float = 0.01
+    """Smallest failed region, as a share of the frame, that calls the fallback."""
     fb_abs_px: float = 1.0
+    """Forward-backward check: a vector is kept where its round trip ends within
+    ``fb_abs_px + fb_rel x |flow|`` pixels."""
     fb_rel: float = 0.05
+    """Share of the flow's length added to ``fb_abs_px`` in the forward-backward check."""
     epipolar_px: float = 2.0
+    """Flow farther than this from its epipolar line, in pixels, is dropped."""
     use_masks: bool = True
+    """Also drop pixels that the user's masks (``--mask-dir``) mark as moving."""
     moving_per_frame: bool = True
+    """A pixel whose flow passes the forward-backward check but leaves its epipolar line in any pair of its
+    frame is treated as moving in every pair of that frame (slow objects stay within the threshold over
+    one frame but not over several)."""
     photometric_max: float = 8.0
+    """A vector is also dropped where the 5x5 mean grey-level difference (0-255) between its pixel and where
+    it lands reaches this or ``photometric_rel`` times that difference's median over the pair direction's
+    vectors that pass the forward-backward check, whichever is larger (:func:`photometric_mask`; at a depth
+    edge the flow of the nearer surface spills onto the farther one, agrees with itself both ways and
+    lands on other texture; 0: off)."""
     photometric_rel: float = 2.0
+    """Multiple of the median grey-level difference in the photometric check (see ``photometric_max``)."""
     match_exposure: bool = True
+    """Scale the second frame's grey levels to the first's mean before the flow (:func:`match_exposure`;
+    auto exposure changes the gain between frames, which brightness constancy reads as motion)."""
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
@@ -378,8 +386,8 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
     fractions, repaired, agreement = [], [], []
     with ThreadPoolExecutor(max_workers=cpu_threads(threads)) as pool:
         # on Ctrl-C map's iterator cancels the queued pairs; on an error in a pair they stop at once too
-        results = tqdm(pool.map(one_pair, pairs), total=len(pairs), desc="flow", unit="pair", disable=not progress)
-        for (i, j), (off_i, off_j, fraction, share, agrees) in zip(pairs, results):
+        results = progress_bar(pool.map(one_pair, pairs), progress, total=len(pairs), desc="flow", unit="pair")
+        for (off_i, off_j, fraction, share, agrees), (i, j) in zip(results, pairs):  # results first, so the bar counts the last pair
             moving[i] |= off_i
             moving[j] |= off_j
             fractions.append(fraction)
@@ -391,6 +399,9 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
     write_json_atomic(root / "index.json", {"pairs": pairs, "valid_fraction": fractions,
                                             "epipolar_agreement": agreement})
     mean_valid = float(np.mean(fractions)) if fractions else 0.0
+    if any(r > 0 for r in repaired):
+        log.info("flow: DeepFlow fallback replaced failed vectors in %d of %d adjacent pairs (%.1f %% of their pixels)",
+                 sum(r > 0 for r in repaired), len(repaired), 100 * float(np.mean(repaired)))
     store = FlowStore(root)
     stage.finish(key, {"pairs": len(pairs), "mean_valid_fraction": mean_valid,
                        "pose_confidence": store.pose_confidence(frames),

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from .cache import StageDir, fingerprint
 from .errors import CvdError, check_settings
+from .progress import progress_bar
 from .result import frame_name, read_json, write_json_atomic
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
@@ -27,29 +27,31 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 
 @dataclass
 class FramesConfig:
-    """Frame selection and resolutions.
-
-    fps: resample to this rate by timestamp; max_frames: keep at most this many,
-    uniformly; start/end: seconds. With none of fps/max_frames, clips of up to
-    ``long_clip_frames`` frames keep every frame and longer ones are sampled
-    uniformly to that many. ``folder_fps`` gives image folders their timestamps;
-    fewer than ``min_frames`` usable frames is an error.
-    A frame is dropped as a repeat of the last kept one (a paused clip) when
-    fewer than ``duplicate_fraction`` of its pixels at depth resolution differ
-    from it by more than 4 grey levels (consecutive frames of slow, smooth
-    motion change about 1 %, re-encoded repeats under 0.05 %).
-    """
+    """Frame selection and the two resolutions the later stages read."""
 
     fps: float | None = None
+    """Resample the clip to this frame rate by timestamp (None: keep the clip's)."""
     max_frames: int | None = None
+    """Keep at most this many frames, uniformly spaced (None: every frame of a clip of up to
+    ``long_clip_frames`` frames, else that many)."""
     start: float | None = None
+    """First second of the clip to use (None: its start)."""
     end: float | None = None
+    """Last second of the clip to use (None: its end)."""
     sfm_long_side: int = 1024
+    """Long side of the images given to SfM, in pixels (never upscaled)."""
     depth_long_side: int = 384
+    """Long side of the depth maps, in pixels (a multiple of 64)."""
     long_clip_frames: int = 300
+    """With neither ``fps`` nor ``max_frames``, a longer clip is sampled uniformly to this many frames."""
     folder_fps: float = 30.0
+    """Frame rate that gives the images of a folder their timestamps."""
     min_frames: int = 2
+    """Fewer usable frames than this is an error."""
     duplicate_fraction: float = 0.002
+    """A frame is dropped as a repeat of the last kept one (a paused clip) when fewer than this share of
+    its pixels at depth resolution differ from it by more than 4 grey levels (consecutive frames of slow,
+    smooth motion change about 1 %, re-encoded repeats under 0.05 %)."""
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
@@ -440,7 +442,7 @@ def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) 
     names: list[str] = []
     sizes = None
     prev_small = None
-    for i, img in tqdm(source.read(indices), total=len(indices), desc="frames", unit="frame", disable=not progress):
+    for i, img in progress_bar(source.read(indices), progress, total=len(indices), desc="frames", unit="frame"):
         h, w = img.shape[:2]
         if sizes is None:
             sizes = (w, h), sfm_size(w, h, cfg.sfm_long_side), depth_size(w, h, cfg.depth_long_side)

@@ -20,12 +20,13 @@ from .sfm import Reconstruction
 
 @dataclass
 class PairsConfig:
-    """max_gap: largest frame gap (None: up to the clip length); min_overlap:
-    shared sparse points over the smaller frame's count, below which a pair of
-    registered frames is dropped."""
+    """Which frame pairs the flow and the fine-tuning use."""
 
     max_gap: int | None = None
+    """Largest frame gap of a pair (None: up to the clip length)."""
     min_overlap: float = 0.2
+    """A pair of registered frames sharing fewer sparse points than this share of the smaller frame's
+    count is dropped."""
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""

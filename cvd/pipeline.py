@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import logging
 import resource
 import shutil
 import sys
@@ -20,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from . import export, finetune, flow, frames, pairs, prior, sfm
-from .cache import STAGES, fingerprint
+from .cache import STAGES, StageDir, fingerprint
 from .device import check_device_name, cpu_ticks, limit_cpu_threads, machine_summary, select_device
 from .errors import CvdError
 from .result import ResultFolder, read_image
@@ -35,22 +36,32 @@ else:  # pragma: no cover
 PRESET_PACKAGE = "cvd.presets"
 PRESET_DIR = importlib.resources.files(PRESET_PACKAGE)
 MIN_FRAMES = 8
+log = logging.getLogger(__name__)
 
 
 @dataclass
 class ProcessConfig:
-    """Every stage's config, in one place; device: auto | cpu | cuda; threads: 0 = all cores."""
+    """Every stage's config, in one place: its defaults are the ``default`` preset."""
 
     frames: frames.FramesConfig = field(default_factory=lambda: frames.FramesConfig(min_frames=MIN_FRAMES))
+    """Decoding and frame selection."""
     sfm: sfm.SfmConfig = field(default_factory=sfm.SfmConfig)
+    """Structure from motion."""
     pairs: pairs.PairsConfig = field(default_factory=pairs.PairsConfig)
+    """Frame pairs."""
     flow: flow.FlowConfig = field(default_factory=flow.FlowConfig)
+    """Optical flow and its checks."""
     prior: prior.PriorConfig = field(default_factory=prior.PriorConfig)
+    """The single-image depth prior."""
     finetune: finetune.FinetuneConfig = field(default_factory=finetune.FinetuneConfig)
+    """Test-time training."""
     export: export.ExportConfig = field(default_factory=export.ExportConfig)
+    """Depth video and point cloud."""
     device: str = "auto"
+    """Where the networks run: auto (CUDA when present), cpu or cuda."""
     threads: int = 0
-
+    """CPU threads for torch, OpenCV and COLMAP (0: all cores; COLMAP's incremental mapper always runs on
+    one, so that a rerun gives the same map)."""
     def validate(self) -> None:
         """Check every stage's settings, so that a bad one stops the run before any stage starts."""
         for stage_config in (self.frames, self.sfm, self.pairs, self.flow, self.prior, self.finetune, self.export):
@@ -180,6 +191,12 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _record_stamp(work: Path, stage: str) -> int | None:
+    """When the stage's completion record was written (None: there is none); unchanged by a run that reused it."""
+    record = StageDir(work, stage).record
+    return record.stat().st_mtime_ns if record.is_file() else None
+
+
 def _cpu_seconds() -> float:
     """User and system CPU time of this process so far, all its threads."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
@@ -213,11 +230,15 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
     wanted = lambda stage: STAGES.index(stage) <= STAGES.index(last)
 
     def timed(name, fn):
+        log.info("%s: started", name)
+        record_before = _record_stamp(work, name)
         t0, c0 = time.perf_counter(), _cpu_seconds()
         value = fn()
         times[name] = round(time.perf_counter() - t0, 3)
         cpu_times[name] = round(_cpu_seconds() - c0, 3)
         peak[name] = round(_peak_rss_mb(), 1)
+        reused = record_before is not None and record_before == _record_stamp(work, name)
+        log.info("%s: %s in %.1f s", name, "reused from the cache" if reused else "done", times[name])
         return value
 
     limit_cpu_threads(config.threads)  # OpenCV's pool too, from the first stage on

@@ -13,16 +13,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from . import frames as frames_stage
-from .device import select_device
 from .cache import StageDir, fingerprint
+from .device import select_device
 from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .geometry import rescale_intrinsics
 from .models import build_prior, prior_class
 from .models.base import DepthNet
 from .models.weights import DEFAULT_WEIGHTS, load_into, require_weights_file, state_checksum
+from .progress import progress_bar
 from .result import Cameras, FrameCamera, ResultFolder, read_image, read_json
 from .sfm import Reconstruction
 from .synth.camera import intrinsics_from_fov
@@ -30,16 +30,17 @@ from .synth.camera import intrinsics_from_fov
 
 @dataclass
 class PriorConfig:
-    """name: the architecture (``pydnet``, ``fastmde``, ``lapdepth-lite``; see
-    :mod:`cvd.models`); weights: a checkpoint of it (None: the weights shipped
-    with cvd, which exist for ``pydnet``); batch_size: frames per forward pass (2 keeps inference under ~100 MB at
-    384x224 and is as fast per frame as 8 on a CPU); min_points: sparse points a
-    frame needs for its own scale estimate."""
+    """The single-image depth network whose per-frame depth the fine-tuning starts from."""
 
     name: str = "pydnet"
+    """The architecture: ``pydnet``, ``fastmde`` or ``lapdepth-lite`` (see :mod:`cvd.models`)."""
     weights: Path | None = None
+    """A checkpoint of that architecture (None: the weights shipped with cvd, which exist for ``pydnet``)."""
     batch_size: int = 2
+    """Frames per forward pass (2 keeps inference under ~100 MB at 384x224 and is as fast per frame as 8 on
+    a CPU)."""
     min_points: int = 10
+    """Sparse points a frame needs for its own scale estimate."""
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
@@ -98,7 +99,7 @@ def run_predict(input_path: Path, out: Path, cfg: PriorConfig, frames_cfg: frame
         K = intrinsics_from_fov(W, H, hfov)
     cams = []
     names = [f.name for f in fr.frames]
-    for k in tqdm(range(0, len(names), cfg.batch_size), desc="prior", unit="batch", disable=not progress):
+    for k in progress_bar(range(0, len(names), cfg.batch_size), progress, desc="prior", unit="batch"):
         batch = names[k:k + cfg.batch_size]
         rgb = [cv2.cvtColor(cv2.imread(str(fr.depth_path(n))), cv2.COLOR_BGR2RGB) for n in batch]
         for name, img, depth in zip(batch, rgb, predict_depth(model, rgb, cfg.batch_size)):
@@ -174,7 +175,7 @@ def run(rec: Reconstruction, work: Path, cfg: PriorConfig, upstream_key: str, de
     root = stage.begin()
     names = [f.name for f in rec.cameras.frames]
     depth = []
-    for k in tqdm(range(0, len(names), cfg.batch_size), desc="prior", unit="batch", disable=not progress):
+    for k in progress_bar(range(0, len(names), cfg.batch_size), progress, desc="prior", unit="batch"):
         rgb = [read_image(rec.image_path(n)) for n in names[k:k + cfg.batch_size]]
         depth.extend(predict_depth(model, rgb, cfg.batch_size))
     depth = np.stack(depth).astype(np.float32)

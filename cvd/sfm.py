@@ -36,6 +36,8 @@ from .frames import Frames
 from .geometry import matrix_from_quaternion, quaternion_from_matrix, rescale_intrinsics
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
 
+log = logging.getLogger(__name__)
+
 MAPPERS = ("incremental", "global")
 # The global mapper (GLOMAP) runs first by default: on a rendered orbit clip (seed 612) the
 # incremental mapper gave 4.6 deg median rotation error and a focal length 12.5 % low, the global
@@ -77,58 +79,67 @@ DEFAULT_TRACKS_PER_VIEW = 600
 
 @dataclass
 class SfmConfig:
-    """camera_model: COLMAP model of the one shared camera, or "auto" (see
-    AUTO_CAMERA_MODELS); intrinsics: known
-    ``fx, fy, cx, cy`` in input-frame pixels (then kept fixed); mapper:
-    "global" (GLOMAP) or "incremental"; fallback_global: retry with the other mapper when
-    fewer than ``fallback_below`` of the frames register or the camera path is cut (``max_path_step``); matching: "exhaustive"
-    (all pairs), "sequential" (each frame with the next ``overlap`` frames) or
-    "auto" (exhaustive up to ``exhaustive_max_frames`` frames, where a window of ``overlap``
-    covers most pairs anyway; with the global mapper a window was as accurate as exhaustive
-    matching on the rendered 60-frame clips at a quarter of its time, see docs/notes/2026-12-15-sfm-matching.md); mask_dir: black = ignore (moving objects); min_registered:
-    fraction below which the stage fails with exit code 3; max_homography_inliers:
-    median fraction of a pair's verified matches that one homography explains,
-    at or above which the clip counts as rotation-only (exit code 3); measured
-    0.99 for a pan from one spot, 0.91 for a 24-frame room clip, 0.59 for the
-    real fox capture; max_interpolated_run:
-    longest run of interior unregistered frames given interpolated poses; max_pose_jump: a
-    frame whose camera centre is more than this many median steps off its neighbours' path is
-    treated as unregistered (0: off; see :func:`pose_outliers`); max_path_step: a step of the camera
-    path more than this many times the steps around it is a cut between wrongly joined pieces of
-    the map: the other mapper is tried; of a map still cut the longest piece is kept (the other
-    frames are dropped) if it holds ``min_registered`` of the frames, else the stage stops with
-    exit code 3 (0: off; see :func:`path_breaks`); tracks_per_view: the global
-    mapper keeps the longest tracks until each frame sees this many (0: all tracks; see
-    DEFAULT_TRACKS_PER_VIEW); sift_upsample: SIFT runs on the SfM images doubled in size (COLMAP's
-    default; see _run_colmap); initial_fov: field of view in degrees across the image's long side
-    that the focal length starts from (COLMAP's own start, 1.2 x the long side, is 45 deg; phone
-    video and depth cameras see 57-70 deg); min_focal_parallax: the sparse points' triangulation
-    angle (90th percentile, degrees) below which the focal length counts as not determined by
-    the clip (see FocalCheck); weak_focal: then "fov" maps again with the focal length of
-    ``initial_fov`` held fixed, "keep" keeps SfM's; both are reported; seed: random seed of COLMAP's RANSAC and mappers, so that a rerun
-    gives the same reconstruction (-1: a new one each run)."""
+    """Structure from motion with pycolmap: features, matching, mapping and the checks on the map."""
 
     camera_model: str = "auto"
+    """COLMAP model of the one shared camera, or "auto": SIMPLE_RADIAL, and SIMPLE_PINHOLE too where
+    that registers too few frames or its distortion is implausible for the frame (docs/pipeline.md)."""
     intrinsics: tuple[float, float, float, float] | None = None
+    """Known ``fx, fy, cx, cy`` in input-frame pixels, then kept fixed, and the global mapper runs first
+    (None: estimated)."""
     mapper: str = "global"
+    """COLMAP mapper: "global" (GLOMAP) or "incremental"."""
     matching: str = "auto"
+    """"exhaustive" (all pairs), "sequential" (each frame with the next ``overlap`` frames) or "auto"
+    (exhaustive up to ``exhaustive_max_frames`` frames, else sequential)."""
     exhaustive_max_frames: int = 24
+    """Clips of up to this many frames are matched exhaustively under "auto" matching; beyond it a window
+    of ``overlap`` covers most pairs anyway (docs/notes/2026-12-15-sfm-matching.md)."""
     fallback_global: bool = True
+    """Retry with the other mapper when fewer than ``fallback_below`` of the frames register or the
+    camera path is cut (``max_path_step``)."""
     fallback_below: float = 0.9
+    """Share of the frames below which the other mapper is tried (see ``fallback_global``)."""
     overlap: int = 20
+    """Window of sequential matching: each frame is matched with the next this many frames."""
     max_features: int = 4096
+    """SIFT features per image."""
     sift_upsample: bool = True
+    """SIFT runs on the SfM images doubled in size (COLMAP's default; see _run_colmap)."""
     initial_fov: float = 65.0
+    """Field of view in degrees across the image's long side that the focal length starts from, and that
+    ``weak_focal`` "fov" holds where the clip does not determine it (COLMAP's own start, 1.2 x the long
+    side, is 45 deg; phone video and depth cameras see 57-70 deg)."""
     min_focal_parallax: float = 6.0
+    """The sparse points' triangulation angle (90th percentile, degrees) below which the focal length
+    counts as not determined by the clip (see FocalCheck; 0: always trust SfM)."""
     weak_focal: str = "fov"
+    """What a weakly determined focal length becomes: "fov" maps again with the focal length of
+    ``initial_fov`` held fixed, "keep" keeps SfM's; both are reported."""
     mask_dir: Path | None = None
+    """Masks named like the frames; black = ignore (moving objects)."""
     min_registered: float = 0.5
+    """Share of the frames below which registration fails the stage (exit code 3)."""
     max_homography_inliers: float = 0.97
+    """Median share of a pair's verified matches that one homography explains, at or above which the clip
+    counts as rotation-only (exit code 3); measured 0.99 for a pan from one spot, 0.91 for a 24-frame room
+    clip, 0.59 for the real fox capture."""
     max_interpolated_run: int = 5
+    """Longest run of interior unregistered frames given interpolated poses."""
     max_pose_jump: float = 10.0
+    """A frame whose camera centre is more than this many median steps off its neighbours' path is
+    treated as unregistered (0: off; see :func:`pose_outliers`)."""
     max_path_step: float = 6.0
+    """A step of the camera path more than this many times the steps around it is a cut between wrongly
+    joined pieces of the map: the other mapper is tried; of a map still cut the longest piece is kept (the
+    other frames are dropped) if it holds ``min_registered`` of the frames, else the stage stops with exit
+    code 3 (0: off; see :func:`path_breaks`)."""
     tracks_per_view: int = DEFAULT_TRACKS_PER_VIEW
+    """The global mapper keeps the longest tracks until each frame sees this many (0: all tracks; see
+    DEFAULT_TRACKS_PER_VIEW)."""
     seed: int = 0
+    """Random seed of COLMAP's RANSAC and mappers, so that a rerun gives the same reconstruction (-1: a new
+    one each run)."""
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
@@ -433,8 +444,13 @@ def _map_models(frames: Frames, cfg: SfmConfig, db: Path, root: Path, threads: i
     order = [first] + ([m for m in MAPPERS if m != first] if cfg.fallback_global else [])
     for k, model in enumerate(models):
         if k:
+            log.info("sfm: mapping again with camera model %s (too few frames registered, or an implausible distortion)",
+                     model)
             set_camera_model(db, model)
-        for mapper in order:
+        for m, mapper in enumerate(order):
+            if m:
+                log.info("sfm: the %s mapper registered %d of %d frames%s; trying the %s mapper", order[m - 1], n,
+                         len(frames.frames), " with a cut camera path" if breaks else "", mapper)
             t0 = time.perf_counter()
             recs = _map(cfg, mapper, db, images, root / f"sparse_{model}_{mapper}_{len(tried)}", fixed, threads)
             rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
@@ -469,6 +485,8 @@ def _run_colmap(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> tup
     rec, mapper = _map_models(frames, cfg, db, root, threads, _camera_models(cfg), cfg.intrinsics is not None, tried)
     focal = check_focal(rec, cfg, frames) if rec is not None else None
     if focal is not None and focal.source == "field of view":
+        log.info("sfm: the clip does not determine the focal length (parallax %.1f deg); mapping again with the "
+                 "%.0f px of initial_fov held fixed", focal.parallax_deg, focal.px)
         set_camera_params(db, "PINHOLE", _colmap_pinhole(focal.intrinsics, frames))
         fixed, fixed_mapper = _map_models(frames, cfg, db, root, threads, ("PINHOLE",), True, tried)
         if fixed is not None and fixed.num_reg_images() >= rec.num_reg_images():
@@ -677,6 +695,8 @@ def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: 
     cut_off = off_the_longest_piece(poses, breaks)
     if sum(p is not None for p in poses) - len(cut_off) < max(2, cfg.min_registered * n):
         raise _cut_path(breaks, frames, diagnostics["mappers_tried"], root)
+    if cut_off:
+        log.info("sfm: the camera path is cut; kept its longest piece and dropped %d frame(s)", len(cut_off))
     for k in cut_off:  # dropped: the map put them in another piece, wrongly joined to this one
         poses[k] = None
         del by_name[f"{frames.frames[k].name}.jpg"]

@@ -85,6 +85,8 @@ def test_batch_records_failures_and_skips_done_clips(batch_input):
         r = rows[name]
         assert r["frames"] == 10 and r["consistency_px_final"] < r["consistency_px_prior"]
         assert (out / r["output"] / "report.json").is_file() and (out / r["log"]).is_file()
+        log = (out / r["log"]).read_text()
+        assert "\r" not in log and "finetune: done in" in log and "export: done in" in log  # a line per stage, no bars
     assert json.loads((out / "batch_summary.json").read_text())["counts"] == {"complete": 2, "failed": 2}
     assert (out / "batch_summary.csv").read_text().count("\n") == 5
 

@@ -88,16 +88,20 @@ def test_summary_counts_pairs_and_warns_when_little_can_be_triangulated_or_the_c
     assert "hypervisor gave 30 % of this machine's CPU time" in summary_text(report, Path("out"))
 
 
-def test_every_process_option_shows_the_default_presets_value():
-    """The help texts' defaults are read from the default preset, so they cannot drift from it."""
-    from cvd.cli import PROCESS_OPTIONS, build_parser, default_setting
+def test_every_process_option_shows_its_settings_docstring_and_default():
+    """The help texts are the fields' docstrings and defaults, so they cannot drift from the settings."""
+    from cvd.cli import PROCESS_OPTIONS, build_parser
+    from cvd.pipeline import ProcessConfig
+    from cvd.settings import plain_text, setting
 
     process = next(a for a in build_parser()._subparsers._group_actions[0].choices.values() if a.prog.endswith("process"))
     helps = {a.dest: a.help for a in process._actions}
-    for option in PROCESS_OPTIONS:
-        value = default_setting(option)
-        if value is None or option == "intrinsics":
-            continue
-        shown = {str(value), format(value, "g")} if isinstance(value, float) else {str(value)}
-        assert any(f"(default: {v}" in helps[option] for v in shown), (option, value, helps[option])
-    assert f"a window of {default_setting('sfm', 'overlap')}" in helps["matching"]
+    for option, (section, name) in PROCESS_OPTIONS.items():
+        field = setting(ProcessConfig(), section, name)
+        assert helps[option].startswith(plain_text(field.doc)), option
+        assert helps[option].endswith(f"{section}.{name})" if section else f"{name})"), option
+        if field.default is not None:
+            value = field.default
+            shown = {str(value), format(value, "g")} if isinstance(value, float) else {str(value)}
+            assert any(f"(default: {v};" in helps[option] for v in shown), (option, value, helps[option])
+    assert "with the next overlap frames" in helps["matching"] and "(default: 65; sfm.initial_fov)" in helps["fov"]

@@ -2,7 +2,6 @@
 
 import dataclasses
 import tomllib
-from pathlib import Path
 
 import pytest
 
@@ -64,16 +63,6 @@ def test_presets_command_lists_them(capsys):
     out = capsys.readouterr().out
     for name, line in preset_summaries().items():
         assert f"{name}  " in out and line in out
-
-
-def test_docs_presets_lists_every_key():
-    text = (Path(__file__).resolve().parents[1] / "docs" / "presets.md").read_text()
-    config = ProcessConfig()
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        keys = [g.name for g in dataclasses.fields(value)] if dataclasses.is_dataclass(value) else [f.name]
-        for key in keys:
-            assert f"`{key}`" in text or f"`{f.name}.{key}`" in text or f"`{key}`, " in text, f"{f.name}.{key}"
 
 
 @pytest.mark.parametrize("setting, words", [

@@ -168,6 +168,7 @@ def test_cli_reuses_the_run_and_prints_a_summary(clip_run):
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "cvd process: complete" in p.stdout and "loss" in p.stdout and "pointcloud.ply" in p.stdout
+    assert "sfm: reused from the cache" in p.stderr and "prior: reused from the cache" in p.stderr  # the log
     from cvd.device import cpu_instruction_set
 
     # every time is shown with what ran it: the instruction set and the fine-tuning's precision

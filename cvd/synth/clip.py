@@ -9,9 +9,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from ..errors import CvdError
+from ..progress import progress_bar
 from ..result import Cameras, FrameCamera, ResultFolder, frame_name
 from .camera import intrinsics_from_fov
 from .render import Renderer
@@ -94,7 +94,7 @@ def render_clip(config: SynthConfig, out: Path | str, overwrite: bool = False, p
     gains = exposure_gains(config)
     frames = []
     try:
-        for i in tqdm(range(config.frames), desc=f"synth {config.scene}", unit="frame", disable=not progress):
+        for i in progress_bar(range(config.frames), progress, desc=f"synth {config.scene}", unit="frame"):
             s = i / (config.frames - 1)
             T = scene.path.cam_from_world(s)
             view = renderer.render(K, T, W, H, s)

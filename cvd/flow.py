@@ -387,7 +387,8 @@ def run(rec: Reconstruction, pairs: list[tuple[int, int]], work: Path, cfg: Flow
     with ThreadPoolExecutor(max_workers=cpu_threads(threads)) as pool:
         # on Ctrl-C map's iterator cancels the queued pairs; on an error in a pair they stop at once too
         results = progress_bar(pool.map(one_pair, pairs), progress, total=len(pairs), desc="flow", unit="pair")
-        for (off_i, off_j, fraction, share, agrees), (i, j) in zip(results, pairs):  # results first, so the bar counts the last pair
+        # results first, so that the bar sees its last pair
+        for (off_i, off_j, fraction, share, agrees), (i, j) in zip(results, pairs):
             moving[i] |= off_i
             moving[j] |= off_j
             fractions.append(fraction)

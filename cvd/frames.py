@@ -15,10 +15,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from .cache import Stage, fingerprint
 from .errors import CvdError, check_settings
+from .progress import progress_bar
 from .result import frame_name, read_json, write_json_atomic
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
@@ -27,31 +27,34 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 
 @dataclass
 class FramesConfig:
-    """Frame selection and resolutions.
-
-    fps: resample to this rate by timestamp; max_frames: keep at most this many,
-    uniformly; start/end: seconds. Of the frames kept, at most ``long_clip_frames``,
-    spread uniformly, are keyframes (SfM, flow and fine-tuning run on them); with
-    ``all_frames`` every other kept frame gets its pose and depth from the keyframes around
-    it (:mod:`cvd.inbetween`), else only keyframes are kept. ``folder_fps`` gives image folders their timestamps;
-    fewer than ``min_frames`` usable frames is an error.
-    A frame is dropped as a repeat of the last kept one (a paused clip) when
-    fewer than ``duplicate_fraction`` of its pixels at depth resolution differ
-    from it by more than 4 grey levels (consecutive frames of slow, smooth
-    motion change about 1 %, re-encoded repeats under 0.05 %).
-    """
+    """Frame selection, keyframes and the two resolutions the later stages read."""
 
     fps: float | None = None
+    """Resample the clip to this frame rate by timestamp (None: keep the clip's)."""
     max_frames: int | None = None
+    """Keep at most this many frames, uniformly spaced (None: every frame)."""
     start: float | None = None
+    """First second of the clip to use (None: its start)."""
     end: float | None = None
+    """Last second of the clip to use (None: its end)."""
     sfm_long_side: int = 1024
+    """Long side of the images given to SfM, in pixels (never upscaled)."""
     depth_long_side: int = 384
+    """Long side of the depth maps, in pixels (a multiple of 64)."""
     long_clip_frames: int = 300
+    """At most this many of the kept frames, spread uniformly, are keyframes: SfM, flow and
+    fine-tuning run on them."""
     all_frames: bool = True
+    """The kept frames that are not keyframes get their pose and depth from the keyframes around
+    them (:mod:`cvd.inbetween`); False: only the keyframes are kept."""
     folder_fps: float = 30.0
+    """Frame rate that gives the images of a folder their timestamps."""
     min_frames: int = 2
+    """Fewer usable frames than this is an error."""
     duplicate_fraction: float = 0.002
+    """A frame is dropped as a repeat of the last kept one (a paused clip) when fewer than this share of
+    its pixels at depth resolution differ from it by more than 4 grey levels (consecutive frames of slow,
+    smooth motion change about 1 %, re-encoded repeats under 0.05 %)."""
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
@@ -458,7 +461,7 @@ def extract_frames(source: FrameSource, cfg: FramesConfig, root: Path, progress:
     names: list[str] = []
     sizes = None
     prev_small = None
-    reading = tqdm(source.read(indices), total=len(indices), desc="frames", unit="frame", disable=not progress)
+    reading = progress_bar(source.read(indices), progress, total=len(indices), desc="frames", unit="frame")
     for position, (i, img) in enumerate(reading):
         h, w = img.shape[:2]
         if sizes is None:

@@ -18,13 +18,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from .cache import Stage
 from .errors import check_settings
 from .finetune import FinetuneConfig, FinetuneResult, fuse_views, network_depth, sharpen_depth_edges, working_size
 from .flow import FlowConfig, flow_estimator, forward_backward_mask, match_exposure
 from .frames import Frames
+from .progress import progress_bar
 from .prior import PriorConfig, PriorDepth, load_prior, predict_depth
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
 from .sfm import Reconstruction, interpolate_pose, undistorter
@@ -153,7 +153,7 @@ def place_frames(frames: Frames, rec: Reconstruction, tuned: FinetuneResult, pri
     estimate = flow_estimator(flow_cfg)
     key_grey = {}
     out, shares = [], []
-    for info in tqdm(frames.inbetween, desc="in-between", unit="frame", disable=not progress):
+    for info in progress_bar(frames.inbetween, progress, desc="in-between", unit="frame"):
         bgr = undistort(cv2.imread(str(frames.inbetween_path(info.name)), cv2.IMREAD_COLOR))
         cv2.imwrite(str(root / "images" / f"{info.name}.png"), bgr)
         a, b, w = bracketing_keyframes(key_times, info.timestamp)

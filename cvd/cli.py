@@ -150,7 +150,7 @@ def _cmd_predict(args) -> int:
 PROCESS_OPTIONS = {
     "fps": ("frames", "fps"), "max_frames": ("frames", "max_frames"), "start": ("frames", "start"),
     "end": ("frames", "end"), "sfm_long_side": ("frames", "sfm_long_side"),
-    "depth_long_side": ("frames", "depth_long_side"),
+    "depth_long_side": ("frames", "depth_long_side"), "keyframes": ("frames", "long_clip_frames"),
     "camera_model": ("sfm", "camera_model"), "intrinsics": ("sfm", "intrinsics"), "fov": ("sfm", "initial_fov"), "mapper": ("sfm", "mapper"),
     "matching": ("sfm", "matching"), "mask_dir": ("sfm", "mask_dir"),
     "max_gap": ("pairs", "max_gap"), "flow_method": ("flow", "method"), "dis_preset": ("flow", "dis_preset"),
@@ -575,6 +575,7 @@ def build_parser() -> argparse.ArgumentParser:
     s(g, "end", type=float)
     s(g, "sfm_long_side", type=int)
     s(g, "depth_long_side", type=int)
+    s(g, "keyframes", type=int)
     g = p.add_argument_group("structure from motion")
     s(g, "camera_model", choices=["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
     s(g, "intrinsics", type=_intrinsics, metavar="FX,FY,CX,CY")

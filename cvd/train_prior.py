@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import multiprocessing
 import os
 import queue
@@ -42,6 +41,7 @@ from .result import ResultFolder, read_image
 from .synth.camera import intrinsics_from_fov, rotation
 from .synth.render import Renderer
 from .synth.scenes import SCENES, build_scene
+from .training import load_checkpoint, save_checkpoint, warmup_cosine
 
 # Scene seeds: clips for tests, examples and benchmarks use seeds below 100 000;
 # training draws from [TRAIN_SEED_BASE, +1e8); validation uses VAL_SEED_BASE + k.
@@ -652,18 +652,12 @@ def format_validation(val: dict) -> str:
     return text
 
 
-def _lr_factor(step: int, total: int) -> float:
-    """Linear warm-up over 100 steps, then cosine decay to 5 %."""
-    if step < 100:
-        return (step + 1) / 100
-    return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(step / total, 1.0)))
+LR_WARMUP_STEPS = 100  # linear warm-up of the learning rate, under a cosine decay to 5 % over all steps
 
 
 def _save_checkpoint(path: Path, nets: dict, opt, step: int, data_state: dict, history: list) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({**{k: m.state_dict() for k, m in nets.items()}, "optimizer": opt.state_dict(), "step": step,
-                "data": json.dumps(data_state), "history": json.dumps(history)}, tmp)
-    os.replace(tmp, path)
+    save_checkpoint(path, {**{k: m.state_dict() for k, m in nets.items()}, "optimizer": opt.state_dict(),
+                           "step": step, "data": json.dumps(data_state), "history": json.dumps(history)})
 
 
 def _weights_metadata(cfg: TrainPriorConfig, model: DepthNet, step: int, validation: dict, history: list) -> dict:
@@ -701,8 +695,9 @@ def _train_steps(cfg: TrainPriorConfig, nets: dict, opt, source, start: int, his
         record(0, None)  # the starting point of the validation curve
     for step in range(start, cfg.steps):
         depth_frozen = "pose_net" in nets and step < cfg.pose_warmup  # a fresh pose net first learns from the prior
+        rate = cfg.lr * warmup_cosine(step, cfg.steps, LR_WARMUP_STEPS)
         for g in opt.param_groups:
-            g["lr"] = 0.0 if depth_frozen and g["net"] == "model" else cfg.lr * _lr_factor(step, cfg.steps)
+            g["lr"] = 0.0 if depth_frozen and g["net"] == "model" else rate
         loss = batch_loss(cfg.data, nets["model"], source.batch(), device, nets.get("pose_net"), anchor, cfg.keep_prior,
                           cfg.abs_rel_weight)
         opt.zero_grad(set_to_none=True)
@@ -743,7 +738,7 @@ def train_prior(cfg: TrainPriorConfig, resume: bool = False, progress: bool = Tr
     opt = torch.optim.Adam([{"params": list(m.parameters()), "net": k} for k, m in nets.items()], lr=cfg.lr)
     start, history, average_state = 0, [], None
     if resume and ckpt_path.is_file():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        ck = load_checkpoint(ckpt_path, device)
         try:
             for k, m in nets.items():
                 m.load_state_dict(ck[k])

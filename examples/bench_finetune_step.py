@@ -21,7 +21,7 @@ import time
 import torch
 
 from cvd.device import PRECISIONS, autocast_dtype
-from cvd.finetune import network_depth
+from cvd.finetune.objective import network_depth
 from cvd.losses import geometric_pair_losses
 from cvd.prior import load_prior
 

@@ -8,11 +8,12 @@ Reads a `cvd bench` / `examples/bench_process.py` clip folder (its `default/work
 `gt/`), predicts every frame's depth again with the fine-tuned weights in
 `default/work/finetune` (and the run's own fine-tuning settings, or each `--edge-steepness`
 given), picks the depth of its edge pixels by colour with each `--edge-pick-gap` given
-(:func:`cvd.finetune.pick_edge_depths`; by default the run's own setting), and scores it unfused and fused with each
-ROUNDS:MAX_GAP[:TOLERANCE] variant (:func:`cvd.finetune.fuse_views`; tolerance 0.1 unless
-given) against the ground truth: AbsRel and δ1 with one scale per sequence, the consistency
-error overall and per gap (1 / 4 / 16, as `cvd eval`), the same error at gaps 3 / 24 / 32, which
-no fusion round pairs directly, and the fusion's time.
+(:func:`cvd.finetune.postprocess.pick_edge_depths`; by default the run's own setting), and scores
+it unfused and fused with each ROUNDS:MAX_GAP[:TOLERANCE] variant
+(:func:`cvd.finetune.postprocess.fuse_views`; tolerance 0.1 unless given) against the ground
+truth: AbsRel and δ1 with one scale per sequence, the consistency error overall and per gap
+(1 / 4 / 16, as `cvd eval`), the same error at gaps 3 / 24 / 32, which no fusion round pairs
+directly, and the fusion's time.
 """
 
 import argparse
@@ -22,7 +23,10 @@ from pathlib import Path
 
 import torch
 
-from cvd.finetune import ClipTensors, FinetuneConfig, frame_images, fuse_views, pick_edge_depths, predict_at
+from cvd.finetune import FinetuneConfig
+from cvd.finetune.clip import ClipTensors, frame_images
+from cvd.finetune.postprocess import fuse_views, pick_edge_depths
+from cvd.finetune.stage import predict_at
 from cvd.flow import FlowStore
 from cvd.metrics import evaluate
 from cvd.models.weights import load_into

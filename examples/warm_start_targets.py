@@ -4,13 +4,13 @@
     python examples/warm_start_targets.py runs/s13_w10/street_653_60f --far-field 256
 
 Reads a `cvd bench` clip folder (its `default/work` stages and `gt/depth`), builds the
-warm-start target (`cvd.finetune.triangulated_targets`) with the default fine-tuning config
+warm-start target (`cvd.finetune.targets.triangulated_targets`) with the default fine-tuning config
 plus the given overrides (e.g. `far_sigma_px=0` turns the far-field bound off), aligns it to the
 ground truth by the median ratio on trusted pixels, and prints the target's AbsRel and delta1,
 and its AbsRel and signed error per band, with the share of all pixels that lie in the band
 outside 1.25x on trusted and on untrusted pixels (where delta1's misses come from).
 ``--far-field D`` also prints, for the pixels at least D metres away, what the flow says of them
-(:func:`cvd.finetune.far_field_inverse_depth`): the least-squares inverse depth and its
+(:func:`cvd.finetune.targets.far_field_inverse_depth`): the least-squares inverse depth and its
 standard deviation over the true inverse depth (medians), grouped by the longest pair gap of
 the frame, and the spread of the aligned prior there.
 """
@@ -24,7 +24,9 @@ import numpy as np
 import torch
 
 from cvd.errors import CvdError
-from cvd.finetune import ClipTensors, FinetuneConfig, far_field_inverse_depth, triangulated_targets
+from cvd.finetune import FinetuneConfig
+from cvd.finetune.clip import ClipTensors
+from cvd.finetune.targets import far_field_inverse_depth, triangulated_targets
 from cvd.flow import FlowStore
 from cvd.pipeline import ProcessConfig, apply_settings, parse_override
 from cvd.prior import PriorDepth

@@ -10,9 +10,13 @@ import torch.nn.functional as F
 
 from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
-from cvd.finetune import (EDGE_MIN_RATIO, FinetuneConfig, LossSpikeGuard, depth_edge_extremes, epoch_pair_ids,
-                          far_field_bound, fit_inverse_depth, fuse_views, guided_fill, network_depth, pick_edge_depths,
-                          pose_flow_residual, sharpen_depth_edges, triangulated_targets, warm_start_lr)
+from cvd.finetune import FinetuneConfig
+from cvd.finetune.objective import network_depth
+from cvd.finetune.postprocess import (EDGE_MIN_RATIO, depth_edge_extremes, fuse_views, pick_edge_depths,
+                                      sharpen_depth_edges)
+from cvd.finetune.targets import (far_field_bound, fit_inverse_depth, guided_fill, pose_flow_residual,
+                                  triangulated_targets)
+from cvd.finetune.trainer import LossSpikeGuard, epoch_pair_ids, warm_start_lr, warm_start_step_count
 from cvd.geometry import depth_seen_from_other_view, relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
 from cvd.pairs import hierarchical_pairs
@@ -310,7 +314,6 @@ def test_far_field_settings_are_checked(bad):
 
 
 def test_the_warm_start_takes_at_most_its_steps_per_frame():
-    from cvd.finetune import warm_start_step_count
 
     cfg = FinetuneConfig(warm_start_steps_per_frame=40)  # 1500 steps, at most 40 per frame
     assert [warm_start_step_count(cfg, n) for n in (12, 16, 37, 38, 300)] == [480, 640, 1480, 1500, 1500]

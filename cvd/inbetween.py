@@ -4,7 +4,7 @@ Keyframes carry SfM, flow and fine-tuning (:mod:`cvd.frames` picks them). Each o
 by PnP on the dense flow from its nearest keyframe, with 3D points from that keyframe's final depth;
 the pose interpolated between the keyframes around it is the starting guess, and the fallback where
 PnP finds too few inliers. Its depth comes from the fine-tuned network, upsampled like the
-keyframes' and averaged with the keyframes around it where they agree (:func:`cvd.finetune.fuse_views`).
+keyframes' and averaged with the keyframes around it where they agree (:func:`cvd.finetune.postprocess.fuse_views`).
 Frames are handled one keyframe interval at a time and written as they go, so memory does not grow
 with the clip. See docs/pipeline.md ("Frames between keyframes").
 """
@@ -21,7 +21,10 @@ import torch
 
 from .cache import Stage
 from .errors import check_settings
-from .finetune import FinetuneConfig, FinetuneResult, fuse_views, network_depth, sharpen_depth_edges, working_size
+from .finetune import FinetuneConfig, FinetuneResult
+from .finetune.clip import working_size
+from .finetune.objective import network_depth
+from .finetune.postprocess import fuse_views, sharpen_depth_edges
 from .flow import FlowConfig, flow_estimator, forward_backward_mask, match_exposure
 from .frames import Frames
 from .progress import progress_bar

@@ -264,7 +264,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         summaries["prior"] = prior_depth.summary
     if wanted("finetune"):
         tuned, key = timed("finetune", lambda: finetune.run(rec, store, prior_depth, config.prior, work,
-                                                            config.finetune, fingerprint(key, prior_key), device, progress))
+                                                            config.finetune, (key, prior_key), device, progress))
         summaries["finetune"] = tuned.summary
     between = None
     if wanted("inbetween") and fr.inbetween:

@@ -20,7 +20,7 @@ from .errors import CvdError
 from .result import Cameras, ResultFolder
 
 FIELDS = ("depth", "valid", "K", "cam_from_world", "images", "source_index", "timestamps", "names",
-          "registered", "width", "height", "units", "cameras", "report", "to_open3d")
+          "registered", "keyframe", "width", "height", "units", "cameras", "report", "to_open3d")
 
 
 class ClipResult:
@@ -31,7 +31,7 @@ class ClipResult:
     (W, H) of depth and images, pixel centres at integer coordinates; ``cam_from_world`` (N, 4, 4)
     float64 world-to-camera, OpenCV axes (x right, y down, z forward); ``images`` (N, H, W, 3)
     uint8 RGB; ``source_index`` (N,) int64 frame number in the input; ``timestamps`` (N,) float64
-    seconds from the input's first frame; ``names`` the N file stems; ``registered`` (N,) bool.
+    seconds from the input's first frame; ``names`` the N file stems; ``registered`` and ``keyframe`` (N,) bool.
     """
 
     def __init__(self, root: Path | str):
@@ -54,6 +54,7 @@ class ClipResult:
         self.source_index = np.array([f.source_index for f in frames], np.int64)
         self.timestamps = np.array([f.timestamp for f in frames], np.float64)
         self.registered = np.array([f.registered for f in frames], bool)
+        self.keyframe = np.array([f.keyframe for f in frames], bool)
         self.width, self.height, self.units = self.cameras.width, self.cameras.height, self.cameras.units
 
     def __len__(self) -> int:

@@ -52,9 +52,10 @@ class FramesConfig:
     min_frames: int = 2
     """Fewer usable frames than this is an error."""
     duplicate_fraction: float = 0.002
-    """A frame is dropped as a repeat of the last kept one (a paused clip) when fewer than this share of
-    its pixels at depth resolution differ from it by more than 4 grey levels (consecutive frames of slow,
-    smooth motion change about 1 %, re-encoded repeats under 0.05 %)."""
+    """A frame is a repeat of the last new one (a paused clip) when fewer than this share of its pixels at
+    depth resolution differ from it by more than 4 grey levels (consecutive frames of slow, smooth motion
+    change about 1 %, re-encoded repeats under 0.05 %). A repeat is never a keyframe: with ``all_frames``
+    it is kept as a frame between keyframes, else dropped."""
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
@@ -449,7 +450,7 @@ def run(input_path: Path, work: Path, cfg: FramesConfig, progress: bool = True) 
 
 
 def extract_frames(source: FrameSource, cfg: FramesConfig, root: Path, progress: bool) -> dict:
-    """Read the selected frames of ``source``, drop repeats, write both resolutions and ``frames.json``
+    """Read the selected frames of ``source``, pick the keyframes, write both resolutions and ``frames.json``
     into ``root``; returns the summary."""
     (root / "sfm").mkdir()
     (root / "depth").mkdir()
@@ -461,6 +462,7 @@ def extract_frames(source: FrameSource, cfg: FramesConfig, root: Path, progress:
     names: list[str] = []
     sizes = None
     prev_small = None
+    key_due, repeats = False, 0
     reading = progress_bar(source.read(indices), progress, total=len(indices), desc="frames", unit="frame")
     for position, (i, img) in enumerate(reading):
         h, w = img.shape[:2]
@@ -471,14 +473,19 @@ def extract_frames(source: FrameSource, cfg: FramesConfig, root: Path, progress:
                            hint="all frames of a clip must have the same size")
         small = cv2.resize(img, sizes[2], interpolation=cv2.INTER_AREA)
         grey = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY).astype(np.int16)
-        if prev_small is not None and (np.abs(grey - prev_small) > 4).mean() < cfg.duplicate_fraction:
+        repeat = prev_small is not None and (np.abs(grey - prev_small) > 4).mean() < cfg.duplicate_fraction
+        if repeat and not cfg.all_frames:
             continue
-        prev_small = grey
+        if not repeat:
+            prev_small = grey
+        key_due = key_due or position in key_positions  # a keyframe slot on a repeat passes to the next new frame
         info = FrameInfo(frame_name(len(kept) + len(inbetween)), i, round(source.timestamp(i), 6))
-        if position not in key_positions:
+        if repeat or not key_due:
             cv2.imwrite(str(root / "inbetween" / f"{info.name}.png"), small)
             inbetween.append(info)
+            repeats += repeat
             continue
+        key_due = False
         cv2.imwrite(str(root / "sfm" / f"{info.name}.jpg"), cv2.resize(img, sizes[1], interpolation=cv2.INTER_AREA),
                     [cv2.IMWRITE_JPEG_QUALITY, 95])
         cv2.imwrite(str(root / "depth" / f"{info.name}.png"), small)
@@ -492,6 +499,6 @@ def extract_frames(source: FrameSource, cfg: FramesConfig, root: Path, progress:
         "depth_size": sizes[2], "source_names": names, "source_fps": source.fps, "source_frames": source.count,
         "decoder": source.decoder,
     })
-    return {"frames": len(kept), "inbetween": len(inbetween), "selected": len(indices),
+    return {"frames": len(kept), "inbetween": len(inbetween), "repeats": repeats, "selected": len(indices),
             "duplicates_dropped": len(indices) - len(kept) - len(inbetween),
             "input_size": sizes[0], "sfm_size": sizes[1], "depth_size": sizes[2]}

@@ -75,11 +75,14 @@ def test_image_folder_natural_order_and_source_index(tmp_path):
     assert fr.frames[1].timestamp == pytest.approx(1 / 30, abs=1e-6)
 
 
-def test_duplicate_frames_of_a_paused_clip_are_dropped(tmp_path):
+def test_repeated_frames_of_a_paused_clip_are_no_keyframes(tmp_path):
     frames = _marker_frames(3)
     video = write_video(tmp_path / "paused.mp4", [frames[0]] * 4 + frames[1:])
     fr, _ = run(video, tmp_path / "work", FramesConfig(), progress=False)
     assert [f.source_index for f in fr.frames] == [0, 4, 5]
+    assert [f.source_index for f in fr.inbetween] == [1, 2, 3]  # they still get depth, from the keyframes
+    fr, _ = run(video, tmp_path / "work2", FramesConfig(all_frames=False), progress=False)
+    assert [f.source_index for f in fr.frames] == [0, 4, 5] and not fr.inbetween
 
 
 def test_bad_inputs(tmp_path):

@@ -473,7 +473,7 @@ def extract_frames(source: FrameSource, cfg: FramesConfig, root: Path, progress:
                            hint="all frames of a clip must have the same size")
         small = cv2.resize(img, sizes[2], interpolation=cv2.INTER_AREA)
         grey = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY).astype(np.int16)
-        repeat = prev_small is not None and (np.abs(grey - prev_small) > 4).mean() < cfg.duplicate_fraction
+        repeat = prev_small is not None and bool((np.abs(grey - prev_small) > 4).mean() < cfg.duplicate_fraction)
         if repeat and not cfg.all_frames:
             continue
         if not repeat:

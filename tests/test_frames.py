@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from cvd.errors import CvdError
+from cvd.result import read_json
 from cvd.frames import FramesConfig, depth_size, run, select_indices
 from tests.helpers import set_mp4_rotation, write_video
 
@@ -81,6 +82,7 @@ def test_repeated_frames_of_a_paused_clip_are_no_keyframes(tmp_path):
     fr, _ = run(video, tmp_path / "work", FramesConfig(), progress=False)
     assert [f.source_index for f in fr.frames] == [0, 4, 5]
     assert [f.source_index for f in fr.inbetween] == [1, 2, 3]  # they still get depth, from the keyframes
+    assert read_json(fr.root / "stage.json", "stage")["summary"]["repeats"] == 3
     fr, _ = run(video, tmp_path / "work2", FramesConfig(all_frames=False), progress=False)
     assert [f.source_index for f in fr.frames] == [0, 4, 5] and not fr.inbetween
 

@@ -191,6 +191,15 @@ class Result:
 
 
 def _peak_rss_mb() -> float:
+    """This process's peak resident memory in MB. Linux's ru_maxrss survives exec, so a ``cvd process``
+    started by a large parent (a benchmark, a batch driver) would report the parent's peak: the
+    kernel's per-image high-water mark (VmHWM) is read where there is one."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

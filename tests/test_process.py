@@ -215,3 +215,14 @@ def test_the_other_priors_fine_tune(clip_run, tmp_path, name):
     # ... while the depth itself gets much better (measured AbsRel 0.137 -> 0.097 lapdepth-lite, whose 96x54
     # working frames are resized to 96x48; when the priors padded: -> 0.065 lapdepth-lite, -> 0.031 fastmde)
     assert evaluate(out, gt.root)["depth"]["sequence"]["abs_rel"] < 0.75 * prior
+
+
+def test_peak_memory_is_the_runs_own_not_its_parents():
+    """ru_maxrss survives exec on Linux: a run started by a process holding 1 GB must not report it."""
+    import subprocess
+    import sys
+
+    held = np.ones(1 << 27)  # 1 GB, touched
+    code = "from cvd.pipeline import _peak_rss_mb; print(_peak_rss_mb())"
+    child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert held.sum() > 0 and child < 900

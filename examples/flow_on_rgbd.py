@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvd.flow import FlowConfig, _estimator, forward_backward_mask, match_exposure
+from cvd.flow import FlowConfig, flow_estimator, forward_backward_mask, match_exposure
 from cvd.rgbd import RgbdConfig, read_rgbd
 
 
@@ -75,7 +75,7 @@ def main() -> None:
     size = tuple(int(x) for x in args.size.split("x"))
     K = seq.K_color.copy()
     K[:2] *= size[0] / seq.color_size[0]
-    estimate = _estimator(FlowConfig())
+    estimate = flow_estimator(FlowConfig())
     grey = lambda k: cv2.resize(cv2.imread(str(seq.color[k]), cv2.IMREAD_GRAYSCALE), size, interpolation=cv2.INTER_AREA)
     rows = {name: [] for name in perturbations(np.random.default_rng(0))}
     for start in range(0, len(seq) - max(args.gaps), args.every):

@@ -267,11 +267,11 @@ def test_photometric_check_drops_flow_spilled_over_depth_edges():
     """Frames 28 and 32 of orbit 752 at the pipeline's 384x216: at the objects' outlines DIS carries
     their flow onto the background, where it passes the forward-backward check but lands on other
     texture; the photometric check drops most of it and keeps the right vectors."""
-    from cvd.flow import FlowConfig, _estimator, forward_backward_mask, photometric_mask
+    from cvd.flow import FlowConfig, flow_estimator, forward_backward_mask, photometric_mask
 
     grey_i, grey_j, _, truth, visible = rendered_pair_with_true_flow("orbit", 752, (28, 32))
     cfg = FlowConfig()
-    f_ij, f_ji = _estimator(cfg)(grey_i, grey_j), _estimator(cfg)(grey_j, grey_i)
+    f_ij, f_ji = flow_estimator(cfg)(grey_i, grey_j), flow_estimator(cfg)(grey_j, grey_i)
     both_ways = forward_backward_mask(f_ij, f_ji, cfg.fb_abs_px, cfg.fb_rel)
     kept = both_ways & photometric_mask(grey_i, grey_j, f_ij, both_ways, cfg.photometric_max, cfg.photometric_rel)
     err = np.linalg.norm(f_ij - truth, axis=-1)
@@ -289,10 +289,10 @@ def test_matching_the_exposure_keeps_dis_accurate_when_the_gain_changes(gain):
     """Frames 28 and 32 of orbit 752, the second one's gain changed as auto exposure does: DIS reads
     the brightness change as motion (median error 0.83 -> 1.26-1.35 px); scaled back to the first
     frame's mean grey level the flow is as accurate as without the change."""
-    from cvd.flow import FlowConfig, _estimator, match_exposure
+    from cvd.flow import FlowConfig, flow_estimator, match_exposure
 
     grey_i, grey_j, _, truth, visible = rendered_pair_with_true_flow("orbit", 752, (28, 32))
-    estimate = _estimator(FlowConfig())
+    estimate = flow_estimator(FlowConfig())
     median_error = lambda b: float(np.median(np.linalg.norm(estimate(grey_i, b) - truth, axis=-1)[visible]))
     changed = np.clip(grey_j.astype(np.float32) * gain, 0, 255).astype(np.uint8)
     matched = match_exposure(grey_i, changed)
@@ -307,15 +307,15 @@ def test_matching_the_exposure_keeps_dis_accurate_when_the_gain_changes(gain):
 def test_deepflow_fills_in_where_dis_fails_on_a_near_striped_box():
     """Frames 50 and 51 of street 713 (the acceptance clip) at the pipeline's 384x216: a striped box
     passes under 2.5 m, DIS's flow on it fails the forward-backward check, DeepFlow's is right."""
-    from cvd.flow import FlowConfig, _estimator, forward_backward_mask, repair_flow
+    from cvd.flow import FlowConfig, flow_estimator, forward_backward_mask, repair_flow
 
     grey_i, grey_j, depth, truth, visible = rendered_pair_with_true_flow("street", 713, (50, 51))
     box = visible & (depth > 0) & (depth < 2.5)
     assert box.mean() > 0.05
 
     cfg = FlowConfig()
-    f_ij, f_ji = _estimator(cfg)(grey_i, grey_j), _estimator(cfg)(grey_j, grey_i)
-    deepflow = _estimator(FlowConfig(method="deepflow"))
+    f_ij, f_ji = flow_estimator(cfg)(grey_i, grey_j), flow_estimator(cfg)(grey_j, grey_i)
+    deepflow = flow_estimator(FlowConfig(method="deepflow"))
     r_ij, r_ji, replaced_i, _ = repair_flow(grey_i, grey_j, f_ij, f_ji, cfg, deepflow)
 
     def right_and_wrong(f, r):

@@ -13,6 +13,8 @@ vectors fill it in (``fallback``). Stored as ``work/flow/IIIIII_JJJJJJ.npz``
 
 from __future__ import annotations
 
+import copy
+
 import logging
 import threading
 from concurrent.futures import CancelledError, ThreadPoolExecutor
@@ -245,9 +247,20 @@ class FlowStore:
         self.pairs = [tuple(p) for p in index["pairs"]]
         self.valid_fraction = {tuple(p): tuple(v) for p, v in zip(index["pairs"], index["valid_fraction"])}
         self.epipolar_agreement = [tuple(a) for a in index.get("epipolar_agreement", [(None, None)] * len(self.pairs))]
+        self.first = 0  # frame index 0 of this store is frame ``first`` of the stored clip
 
     def load(self, i: int, j: int) -> PairFlow:
-        return _load_pair(self.root, i, j)
+        return _load_pair(self.root, i + self.first, j + self.first)
+
+    def window(self, frames: range) -> "FlowStore":
+        """The pairs inside the consecutive ``frames``, indexed from ``frames.start``."""
+        inside = [k for k, (i, j) in enumerate(self.pairs) if frames.start <= i and j < frames.stop]
+        view = copy.copy(self)
+        view.first = self.first + frames.start
+        view.pairs = [(self.pairs[k][0] - frames.start, self.pairs[k][1] - frames.start) for k in inside]
+        view.valid_fraction = {p: self.valid_fraction[self.pairs[k]] for p, k in zip(view.pairs, inside)}
+        view.epipolar_agreement = [self.epipolar_agreement[k] for k in inside]
+        return view
 
     def pose_confidence(self, frames: list) -> dict[str, float | None]:
         """Frame name -> :func:`frame_agreement` of ``frames`` (the SfM cameras' frames)."""

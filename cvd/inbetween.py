@@ -151,7 +151,7 @@ def place_frames(frames: Frames, rec: Reconstruction, tuned: FinetuneResult, pri
     undistort = undistorter(K, np.asarray(rec.summary.get("distortion", np.zeros(5))), (W, H))
     key_times = [f.timestamp for f in cams.frames]
     size = working_size((W, H), finetune_cfg.resolution)
-    model, _ = load_prior(tuned.weights_path, device, prior_cfg.name)
+    networks = {}  # the fine-tuned network of the window in use (one at a time: frames come in time order)
     prior_model, _ = load_prior(prior_cfg.weights, device, prior_cfg.name)
     estimate = flow_estimator(flow_cfg)
     key_grey = {}
@@ -170,6 +170,10 @@ def place_frames(frames: Frames, rec: Reconstruction, tuned: FinetuneResult, pri
         camera = FrameCamera(info.name, info.source_index, info.timestamp, K, guess if pose is None else pose,
                              registered=pose is not None, keyframe=False)
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        weights = tuned.weights_for(near)
+        if weights not in networks:
+            networks = {weights: load_prior(weights, device, prior_cfg.name)[0]}
+        model = networks[weights]
         with torch.no_grad():
             own = sharpen_depth_edges(network_depth(model, _network_input(rgb, size, device), prior.scale).float().cpu(),
                                       (H, W), finetune_cfg.edge_steepness)[0]
@@ -190,8 +194,8 @@ def _fused(own: torch.Tensor, camera: FrameCamera, key_cams: list[FrameCamera], 
     """(H, W) depth of a frame, its own ``own`` averaged with its keyframes' where they agree."""
     if cfg.fuse_max_gap <= 0:
         return own.numpy()
-    depth = torch.stack([torch.from_numpy(np.asarray(d, np.float32)) for d in key_depth[:1]] + [own]
-                        + [torch.from_numpy(np.asarray(d, np.float32)) for d in key_depth[1:]])
+    keys = [torch.tensor(np.asarray(d), dtype=torch.float32) for d in key_depth]  # copies of memory-mapped depth
+    depth = torch.stack(keys[:1] + [own] + keys[1:])
     order = key_cams[:1] + [camera] + key_cams[1:]
     K = torch.tensor(np.stack([c.K for c in order]), dtype=torch.float32)
     poses = torch.tensor(np.stack([c.cam_from_world for c in order]), dtype=torch.float32)

@@ -16,7 +16,8 @@ import torch
 
 from . import geometry
 from .errors import CvdError
-from .result import ResultFolder
+from .finetune.windows import window_owners
+from .result import ResultFolder, read_json
 
 CONSISTENCY_GAPS = (1, 4, 16)
 VISIBILITY_TOL = 0.02
@@ -284,6 +285,42 @@ def evaluate(pred_dir, gt_dir, depth: np.ndarray | None = None, gaps=CONSISTENCY
     if not m.keyframe.all():
         out["by_kind"] = {kind: _kind_metrics(m, scaled, errors["scale"], chosen, gaps)
                           for kind, chosen in (("keyframes", m.keyframe), ("inbetween", ~m.keyframe))}
+    windows = _finetune_windows(pred.root)
+    if len(windows) > 1:
+        out["window_seams"] = window_seams(scaled, m, windows, gaps)
+    return out
+
+
+def _finetune_windows(root: Path) -> list[range]:
+    """The windows of keyframes the result was fine-tuned in, from its report (one, or none without a report)."""
+    path = root / "report.json"
+    if not path.is_file():
+        return []
+    finetune = read_json(path, "run report").get("stages", {}).get("finetune") or {}
+    return [range(*w["frames"]) for w in finetune.get("windows", [])]
+
+
+def window_seams(scaled: list[np.ndarray], m: _Matched, windows: list[range], gaps=CONSISTENCY_GAPS) -> dict:
+    """Consistency error of the pairs (i, i + g) whose two frames take their depth from the same window's
+    network ("inside") and of those across a border between windows ("across"); a frame between keyframes
+    counts with the keyframe before it (:func:`cvd.finetune.windows.window_owners`)."""
+    n = len(scaled)
+    key_positions = np.nonzero(m.keyframe)[0]
+    before = np.clip(np.searchsorted(key_positions, np.arange(n), side="right") - 1, 0, None)
+    owner = window_owners(windows, len(key_positions))[before]
+    out = {}
+    for name, same in (("inside", True), ("across", False)):
+        total, pixels = 0.0, 0
+        for g in gaps:
+            if n <= g:
+                continue
+            sources = np.zeros(n, bool)
+            sources[:n - g] = (owner[:n - g] == owner[g:]) == same
+            c = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses, (g,), sources=sources)
+            total += c["mean"] * c["pixels"] if c["pixels"] else 0.0
+            pixels += c["pixels"]
+        out[name] = total / pixels if pixels else float("nan")
+        out[f"{name}_pixels"] = pixels
     return out
 
 
@@ -318,6 +355,9 @@ def format_table(metrics: dict, by_depth: bool = False) -> str:
     for kind, k in metrics.get("by_kind", {}).items():
         lines.append(f"{kind:<23s} {k['frames']} frames: abs_rel {k['abs_rel']:.4f}  delta1 {k['delta1']:.4f}  "
                      f"consistency {k['consistency']:.4f}")
+    if "window_seams" in metrics:
+        w = metrics["window_seams"]
+        lines.append(f"consistency by window   inside {w['inside']:.4f}  across borders {w['across']:.4f}")
     if "ate" in p:
         lines.append(f"rotation error (deg)    mean {p['rotation_error_deg_mean']:.3f}  median {p['rotation_error_deg_median']:.3f}")
         lines.append(f"ATE                     {p['ate']:.4g}  ({p['ate_percent']:.3f} % of extent)")

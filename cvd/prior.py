@@ -125,7 +125,11 @@ class PriorDepth:
     @classmethod
     def load(cls, root: Path) -> "PriorDepth":
         summary = read_json(root / "stage.json", "stage record")["summary"]
-        return cls(np.load(root / "depth.npy"), summary["scale"], summary)
+        return cls(np.load(root / "depth.npy", mmap_mode="r"), summary["scale"], summary)
+
+    def window(self, frames: range) -> "PriorDepth":
+        """The depth of the consecutive ``frames`` only."""
+        return PriorDepth(self.depth[frames.start:frames.stop], self.scale, self.summary)
 
 
 def sparse_depth_samples(rec: Reconstruction, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -192,6 +192,12 @@ class Reconstruction:
     def points_seen_by(self, frame_index: int) -> np.ndarray:
         return self.obs_point[self.obs_frame == frame_index]
 
+    def window(self, frames: range) -> "Reconstruction":
+        """The map seen from the consecutive ``frames`` only, indexed from ``frames.start``."""
+        seen = (self.obs_frame >= frames.start) & (self.obs_frame < frames.stop)
+        cams = Cameras(self.cameras.width, self.cameras.height, self.cameras.units, self.cameras.frames[frames.start:frames.stop])
+        return Reconstruction(self.root, cams, self.xyz, self.obs_frame[seen] - frames.start, self.obs_point[seen], self.summary)
+
     @classmethod
     def load(cls, root: Path) -> "Reconstruction":
         cams = Cameras.from_json(read_json(root / "cameras.json", "SfM cameras"))

@@ -12,8 +12,8 @@ from cvd.device import autocast_dtype, native_bf16
 from cvd.errors import CvdError
 from cvd.finetune import FinetuneConfig
 from cvd.finetune.objective import network_depth
-from cvd.finetune.postprocess import (EDGE_MIN_RATIO, depth_edge_extremes, fuse_views, pick_edge_depths,
-                                      sharpen_depth_edges)
+from cvd.finetune.postprocess import (EDGE_MIN_RATIO, depth_edge_extremes, fuse_views, fuse_views_in_chunks,
+                                      pick_edge_depths, sharpen_depth_edges)
 from cvd.finetune.targets import (far_field_bound, fit_inverse_depth, guided_fill, pose_flow_residual,
                                   triangulated_targets)
 from cvd.finetune.trainer import LossSpikeGuard, epoch_pair_ids, warm_start_lr, warm_start_step_count
@@ -222,6 +222,19 @@ def test_view_fusion_averages_out_noise_and_keeps_what_disagrees(street_gt):
     assert ((fused[[4, 6]] - depth[[4, 6]]).abs() / depth[[4, 6]]).max() < 0.11  # nothing beyond the tolerance
     same, views = fuse_views(noisy, K, poses, 0, 0.1)
     assert torch.equal(same, noisy) and views == 1
+
+
+def test_view_fusion_in_chunks_of_frames_is_the_fusion_of_all_frames(street_gt):
+    """Each chunk takes the frames its result depends on, so a long clip fuses like a short one."""
+    clip, depth = street_gt
+    torch.manual_seed(0)
+    noisy = (depth * (1 + 0.03 * torch.randn_like(depth))).numpy()
+    whole, views = fuse_views(torch.from_numpy(noisy), clip.K, clip.poses, 2, 0.1, rounds=2)
+    assert len(noisy) > 3 + 2 * (2 * 2)  # frames beyond the reach of a chunk and its margins
+    for chunk in (1, 3):
+        out = np.zeros_like(noisy)
+        mean_views = fuse_views_in_chunks(noisy, out, clip.K, clip.poses, 2, 0.1, 2, chunk)
+        assert np.allclose(out, whole.numpy(), rtol=1e-6, atol=0) and mean_views > 1
 
 
 def test_pose_flow_residual_is_zero_for_exact_flow_and_grows_with_wrong_poses(street_gt):

@@ -108,3 +108,15 @@ def test_streaming_keeps_memory_flat(tmp_path):
     fr, _ = run(video, tmp_path / "work", FramesConfig(max_frames=10), progress=False)
     assert len(fr.frames) == 10
     assert len(list((tmp_path / "work" / "frames" / "depth").glob("*.png"))) == 10
+
+
+def test_a_clip_whose_frames_change_size_is_refused_and_nothing_is_marked_done(tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(6):
+        size = (96, 160) if k != 4 else (120, 160)
+        cv2.imwrite(str(folder / f"{k:03d}.png"), np.random.default_rng(k).integers(0, 255, (*size, 3), np.uint8))
+    with pytest.raises(CvdError, match="frame 004 is 160x120, earlier frames are 160x96") as err:
+        run(folder, tmp_path / "work", FramesConfig(), progress=False)
+    assert err.value.code == 2 and "same size" in err.value.hint
+    assert not (tmp_path / "work" / "frames" / "stage.json").exists()

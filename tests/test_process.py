@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from cvd.errors import EXIT_RECONSTRUCTION, EXIT_USAGE, CvdError
+from cvd.finetune import stage as finetune_stage
 from cvd.metrics import evaluate
 from cvd.pipeline import ProcessConfig, apply_settings, load_preset, preset_names, process
 from cvd.result import Cameras, ResultFolder, read_json, write_json_atomic
@@ -112,6 +113,41 @@ def test_interrupted_finetuning_resumes(clip_run, tmp_path, monkeypatch):
     ft = again.report["stages"]["finetune"]
     assert ft["resumed"] and again.report["status"] == "complete"
     assert [h["phase"] for h in ft["history"]] == ["prior", "warm_start", "epoch", "epoch", "final"]
+
+
+def test_a_clip_with_more_keyframes_than_a_window_is_fine_tuned_in_windows_and_resumes_in_one(
+        clip_run, tmp_path, monkeypatch):
+    gt, result = clip_run
+    out = tmp_path / "out"
+    shutil.copytree(result.out / "work", out / "work", ignore=shutil.ignore_patterns("finetune"))
+    config = apply_settings(_fast_config(), {"finetune": {"window_frames": 8, "window_overlap": 2}}, "test")
+    tuned = []
+    fine_tune_window = finetune_stage.fine_tune_window
+
+    def interrupted_in_the_second(*args, **kwargs):
+        tuned.append(args[2].cameras.names[0])
+        if len(tuned) == 2:
+            raise KeyboardInterrupt
+        return fine_tune_window(*args, **kwargs)
+
+    monkeypatch.setattr(finetune_stage, "fine_tune_window", interrupted_in_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        process(gt.frames_dir, out, config, progress=False)
+    first_window = (out / "work" / "finetune" / "windows" / "0.json").stat().st_mtime_ns
+    monkeypatch.setattr(finetune_stage, "fine_tune_window", lambda *a, **k: tuned.append(a[2].cameras.names[0])
+                        or fine_tune_window(*a, **k))
+    again = process(gt.frames_dir, out, config, resume=True, progress=False)
+    assert tuned == ["000000", "000004", "000004", "000008"]  # the rerun starts in the window it stopped in
+    assert (out / "work" / "finetune" / "windows" / "0.json").stat().st_mtime_ns == first_window
+    ft = again.report["stages"]["finetune"]
+    assert [w["frames"] for w in ft["windows"]] == [[0, 8], [4, 12], [8, 16]]
+    assert ft["pairs_across_windows"] > 0
+    whole, windowed = evaluate(result.out, gt.root), evaluate(out, gt.root)
+    assert windowed["depth"]["sequence"]["abs_rel"] <= 1.3 * whole["depth"]["sequence"]["abs_rel"] + 0.01
+    assert windowed["consistency"]["mean"] <= 1.5 * whole["consistency"]["mean"] + 0.002
+    seams = windowed["window_seams"]  # pairs whose frames two windows' networks predicted
+    assert seams["across_pixels"] > 0 and seams["across"] <= 1.5 * seams["inside"]
+    assert "window_seams" not in whole
 
 
 def test_bad_inputs(clip_run, tmp_path):

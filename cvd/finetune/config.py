@@ -112,6 +112,15 @@ class FinetuneConfig:
     fuse_rounds: int = 4
     """Rounds of the fusion, each on the previous round's depth."""
 
+    # windows: clips with more keyframes than one fine-tuning holds (:mod:`cvd.finetune.windows`)
+    window_frames: int = 300
+    """Keyframes fine-tuned together; a clip with more is fine-tuned in windows of this many, in turn, each
+    from the previous window's weights, on the pairs inside it (0: one window whatever the clip's length).
+    Fine-tuning's memory grows with the window, not the clip."""
+    window_overlap: int = 32
+    """Keyframes that consecutive windows share at least; their depth fades from one window's to the next's
+    over them."""
+
     # guards: checks that stop a run going wrong
     max_flow_residual_px: float = 3.0
     """Stop (exit 3) before training when the flow's median residual to the SfM geometry exceeds this
@@ -137,6 +146,10 @@ class FinetuneConfig:
                            "batch sizes >= 1")
         if self.epoch_min_gap < 1:
             raise CvdError(f"finetune.epoch_min_gap must be >= 1 (1: all pairs), got {self.epoch_min_gap}")
+        if self.window_frames < 0 or (self.window_frames > 0 and not 0 <= 2 * self.window_overlap < self.window_frames):
+            raise CvdError(f"finetune.window_frames must be >= 0 (0: one window) and window_overlap under half of it, "
+                           f"got {self.window_frames} and {self.window_overlap}",
+                           hint="the defaults are window_frames = 300 and window_overlap = 32")
         if self.precision not in PRECISIONS:
             raise CvdError(f"finetune.precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         weights = {"anchor_weight": self.anchor_weight, "smoothness_weight": self.smoothness_weight,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -124,3 +125,20 @@ def fuse_views(depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tenso
                     count[a] += agree.float()
         depth = total / count
     return depth, round(float(count.mean()), 3)
+
+
+def fuse_views_in_chunks(depth: np.ndarray, out: np.ndarray, K: torch.Tensor, cam_from_world: torch.Tensor,
+                         max_gap: int, tolerance: float, rounds: int, chunk_frames: int) -> float:
+    """:func:`fuse_views` of the (N, H, W) ``depth`` (an array or memory map) written into ``out``,
+    ``chunk_frames`` frames at a time, each with the ``rounds * max_gap`` frames on either side that
+    its result depends on, so the result is that of one call on all frames; returns the mean views
+    fused of the written frames' chunks (K: (N, 3, 3), cam_from_world: (N, 4, 4))."""
+    n, margin, views = len(depth), rounds * max_gap, 0.0
+    for lo in range(0, n, chunk_frames):
+        hi = min(lo + chunk_frames, n)
+        a, b = max(0, lo - margin), min(n, hi + margin)
+        fused, mean_views = fuse_views(torch.from_numpy(np.array(depth[a:b])), K[a:b], cam_from_world[a:b],
+                                       max_gap, tolerance, rounds)
+        out[lo:hi] = fused[lo - a:hi - a].numpy()
+        views += mean_views * (hi - lo)
+    return round(views / n, 3)

@@ -112,7 +112,12 @@ def trainable_prior(prior_cfg: PriorConfig, cfg: FinetuneConfig, device) -> tupl
         for p in model.encoder.parameters():
             p.requires_grad_(False)
     params = [p for p in model.parameters() if p.requires_grad]
-    return model, params, torch.optim.Adam(params, lr=cfg.lr, fused=True)
+    return model, params, adam(params, cfg)
+
+
+def adam(params: list[torch.nn.Parameter], cfg: FinetuneConfig) -> torch.optim.Adam:
+    """A fresh Adam optimiser of ``params`` at the epochs' rate ``lr``."""
+    return torch.optim.Adam(params, lr=cfg.lr, fused=True)
 
 
 def saturated_share(depth: torch.Tensor, scale: float) -> float:

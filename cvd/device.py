@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 from pathlib import Path
 
@@ -43,6 +45,15 @@ def select_device(name: str = "auto", threads: int = 0) -> torch.device:
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     return torch.device(name)
+
+
+def release_free_memory() -> None:
+    """Hand the C heap's freed pages back to the OS (glibc's ``malloc_trim``; elsewhere nothing):
+    a stage's many frame-sized tensors otherwise stay resident after it ends."""
+    name = ctypes.util.find_library("c")
+    libc = ctypes.CDLL(name) if name else None
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
 
 
 def cpu_ticks() -> tuple[int, int] | None:

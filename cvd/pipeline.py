@@ -22,7 +22,7 @@ from pathlib import Path
 
 from . import export, finetune, flow, frames, inbetween, pairs, prior, sfm
 from .cache import STAGES, StageDir, fingerprint
-from .device import check_device_name, cpu_ticks, limit_cpu_threads, machine_summary, select_device
+from .device import check_device_name, cpu_ticks, limit_cpu_threads, machine_summary, release_free_memory, select_device
 from .errors import CvdError
 from .result import ResultFolder, read_image
 
@@ -246,6 +246,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         record_before = _record_stamp(work, name)
         t0, c0 = time.perf_counter(), _cpu_seconds()
         value = fn()
+        release_free_memory()
         times[name] = round(time.perf_counter() - t0, 3)
         cpu_times[name] = round(_cpu_seconds() - c0, 3)
         peak[name] = round(_peak_rss_mb(), 1)

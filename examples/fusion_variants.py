@@ -73,15 +73,19 @@ def main() -> None:
     if args.edge_pick_gap and min(args.edge_pick_gap) < 0:
         parser.error("--edge-pick-gap values must be >= 0")
     run, gt = args.clip / "default", args.clip / "gt"
-    if not (run / "work" / "finetune" / "weights.safetensors").is_file() or not (run / "report.json").is_file():
-        parser.error(f"{run} is not a finished run with fine-tuned weights (work/finetune/weights.safetensors)")
-    work, config = run / "work", json.loads((run / "report.json").read_text())["config"]
+    weights = run / "work" / "finetune" / "windows" / "0.safetensors"
+    if not weights.is_file() or not (run / "report.json").is_file():
+        parser.error(f"{run} is not a finished run with fine-tuned weights ({weights})")
+    report = json.loads((run / "report.json").read_text())
+    work, config = run / "work", report["config"]
+    if len(report["stages"]["finetune"].get("windows") or [None]) > 1:
+        parser.error(f"{run} was fine-tuned in windows of keyframes; this script takes one network")
     prior = PriorDepth.load(work / "prior")
     rec = Reconstruction.load(work / "sfm")
     cfg = FinetuneConfig(**{"edge_steepness": 0.0, "edge_pick_gap": 0, **config["finetune"]})  # older runs: off
     clip = ClipTensors(rec, FlowStore(work / "flow"), prior, cfg, "cpu")
     model = build_prior(config["prior"]["name"])
-    load_into(model, work / "finetune" / "weights.safetensors")
+    load_into(model, weights)
     cams = rec.cameras
     K, poses = torch.from_numpy(cams.intrinsics()).float(), torch.from_numpy(cams.poses()).float()
     images = frame_images(rec, (cams.width, cams.height))

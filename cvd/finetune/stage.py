@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..cache import Stage
-from ..device import autocast_dtype
+from ..device import autocast_dtype, release_free_memory
 from ..flow import FlowStore
 from ..models.base import DepthNet
 from ..models.weights import load_into, save_weights
@@ -28,6 +28,8 @@ from .trainer import (Checkpoint, TrainingSetup, TrainingState, adam, epoch_pair
 from .windows import blend_weights, frame_windows, window_owners
 
 log = logging.getLogger(__name__)
+
+UPSAMPLE_CHUNK = 16  # frames upsampled at a time by predict_at
 
 
 @dataclass
@@ -92,6 +94,8 @@ def run(rec: Reconstruction, store: FlowStore, prior: PriorDepth, prior_cfg: Pri
         write_json_atomic(_window_path(stage.path, k, ".json"), {"key": stage.key, "summary": summary})
         finished.append(summary)
         checkpoint.path.unlink(missing_ok=True)
+        del depth
+        release_free_memory()
     fused_views = _write_depth(stage.path, windows, rec, cfg)
     last = finished[-1]
     summary = {key: last[key] for key in ("working_size", "initial", "final", "history", "flow_residual_px",
@@ -173,6 +177,7 @@ def fine_tune_window(model: DepthNet, params: list, rec: Reconstruction, store: 
     del fit  # (4, N, H, W) float32, not needed past the targets
     setup = TrainingSetup(model, params, opt, clip, prior.scale, autocast_dtype(cfg.precision, device), cfg)
     train(setup, state, targets, checkpoint, progress)
+    del targets  # (N, H, W) maps, not needed for the final depth
     depth, edge_picked = final_depth(model, clip, rec, prior.scale, cfg)
     summary = {"pairs": len(clip.pairs), "epoch_pairs": len(epoch_pair_ids(clip.pairs, cfg.epoch_min_gap)),
                "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),
@@ -187,9 +192,12 @@ def predict_at(model: DepthNet, clip: ClipTensors, scale: float, size: tuple[int
                edge_steepness: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(N, H, W) float32 CPU depth of every frame at ``size`` (H, W), upsampled from the working
     resolution (:func:`sharpen_depth_edges`), before any view fusion, with the extremes of its
-    edges (:func:`depth_edge_extremes`) that :func:`pick_edge_depths` chooses from."""
+    edges (:func:`depth_edge_extremes`) that :func:`pick_edge_depths` chooses from. Upsampled
+    ``UPSAMPLE_CHUNK`` frames at a time, which bounds the temporary memory."""
     work = predict_all(model, clip, scale).float().cpu()
-    return (sharpen_depth_edges(work, size, edge_steepness), *depth_edge_extremes(work, size))
+    parts = [(sharpen_depth_edges(w, size, edge_steepness), *depth_edge_extremes(w, size))
+             for w in work.split(UPSAMPLE_CHUNK)]
+    return tuple(torch.cat(maps) for maps in zip(*parts))
 
 
 def final_depth(model: DepthNet, clip: ClipTensors, rec: Reconstruction, scale: float,

@@ -96,29 +96,41 @@ def frame_points(depth: np.ndarray, image: np.ndarray, K: np.ndarray, cam_from_w
     return world[0].numpy()[ok].astype(np.float64), image[::stride, ::stride][ok] / 255.0
 
 
+POINT_CLOUD_CHUNK = 16  # frames unprojected and down-sampled together, which bounds the memory
+
+
 def point_cloud(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, cfg: ExportConfig,
                 frames: range | None = None, normals: bool = False) -> o3d.geometry.PointCloud:
     """Coloured world-frame point cloud fused over ``frames`` (every ``frame_stride``-th by default) of
-    (N, H, W) depth and (H, W, 3) uint8 frames: voxel down-sampling, then statistical outlier removal."""
+    (N, H, W) depth and (H, W, 3) uint8 frames: voxel down-sampling (``POINT_CLOUD_CHUNK`` frames at a
+    time, then of their union), then statistical outlier removal."""
     cap = depth_cap(depth, cfg)
     frames = frames if frames is not None else range(0, len(depth), cfg.frame_stride)
-    parts = [frame_points(depth[k], images[k], cameras.frames[k].K, cameras.frames[k].cam_from_world, cap,
-                          cfg.point_stride) for k in frames]
+    voxel = cfg.voxel_size if cfg.voxel_size is not None else float(np.median(depth[depth > 0])) / 256
     cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(np.concatenate([p for p, _ in parts]))
-    cloud.colors = o3d.utility.Vector3dVector(np.concatenate([c for _, c in parts]))
+    for start in range(0, len(frames), POINT_CLOUD_CHUNK):
+        parts = [frame_points(depth[k], images[k], cameras.frames[k].K, cameras.frames[k].cam_from_world, cap,
+                              cfg.point_stride) for k in frames[start:start + POINT_CLOUD_CHUNK]]
+        part = o3d.geometry.PointCloud()
+        part.points = o3d.utility.Vector3dVector(np.concatenate([p for p, _ in parts]))
+        part.colors = o3d.utility.Vector3dVector(np.concatenate([c for _, c in parts]))
+        cloud += _voxel_down_sample(part, voxel)
     if len(cloud.points) == 0:
         return cloud
-    voxel = cfg.voxel_size if cfg.voxel_size is not None else float(np.median(depth[depth > 0])) / 256
-    extent = float(np.max(cloud.get_max_bound() - cloud.get_min_bound()))
-    voxel = max(voxel, extent / 2**20)  # Open3D refuses grids of more than ~2^21 cells a side
-    cloud = cloud.voxel_down_sample(voxel)
+    cloud = _voxel_down_sample(cloud, voxel)
     if cfg.outlier_neighbors > 0 and len(cloud.points) > cfg.outlier_neighbors:
         cloud, _ = cloud.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std)
     if normals:
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8 * voxel, max_nn=30))
         cloud.orient_normals_towards_camera_location(cameras.frames[frames[len(frames) // 2]].centre())
     return cloud
+
+
+def _voxel_down_sample(cloud: o3d.geometry.PointCloud, voxel: float) -> o3d.geometry.PointCloud:
+    if len(cloud.points) == 0:
+        return cloud
+    extent = float(np.max(cloud.get_max_bound() - cloud.get_min_bound()))
+    return cloud.voxel_down_sample(max(voxel, extent / 2**20))  # Open3D refuses grids of more than ~2^21 cells a side
 
 
 def tsdf_mesh(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, cfg: ExportConfig,

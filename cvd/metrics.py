@@ -302,26 +302,28 @@ def _finetune_windows(root: Path) -> list[range]:
 
 def window_seams(scaled: list[np.ndarray], m: _Matched, windows: list[range], gaps=CONSISTENCY_GAPS) -> dict:
     """Consistency error of the pairs (i, i + g) whose two frames take their depth from the same window's
-    network ("inside") and of those across a border between windows ("across"); a frame between keyframes
-    counts with the keyframe before it (:func:`cvd.finetune.windows.window_owners`)."""
+    network ("inside") and of those across a border between windows ("across"), per gap and as the mean
+    over the gaps that have both (the error grows with the gap, and pairs across a border are more often
+    far apart); a frame between keyframes counts with the keyframe before it
+    (:func:`cvd.finetune.windows.window_owners`)."""
     n = len(scaled)
     key_positions = np.nonzero(m.keyframe)[0]
     before = np.clip(np.searchsorted(key_positions, np.arange(n), side="right") - 1, 0, None)
     owner = window_owners(windows, len(key_positions))[before]
-    out = {}
-    for name, same in (("inside", True), ("across", False)):
-        total, pixels = 0.0, 0
-        for g in gaps:
-            if n <= g:
-                continue
+    per_gap = {}
+    for g in (g for g in gaps if g < n):
+        row = {}
+        for name, same in (("inside", True), ("across", False)):
             sources = np.zeros(n, bool)
             sources[:n - g] = (owner[:n - g] == owner[g:]) == same
             c = consistency_error(scaled, m.gt_depth, m.K, m.gt_poses, (g,), sources=sources)
-            total += c["mean"] * c["pixels"] if c["pixels"] else 0.0
-            pixels += c["pixels"]
-        out[name] = total / pixels if pixels else float("nan")
-        out[f"{name}_pixels"] = pixels
-    return out
+            row.update({name: c["mean"] if c["pixels"] else float("nan"), f"{name}_pixels": c["pixels"]})
+        per_gap[g] = row
+    both = [r for r in per_gap.values() if r["inside_pixels"] and r["across_pixels"]]
+    mean = lambda name: float(np.mean([r[name] for r in both])) if both else float("nan")
+    return {"inside": mean("inside"), "across": mean("across"), "per_gap": per_gap,
+            "inside_pixels": sum(r["inside_pixels"] for r in per_gap.values()),
+            "across_pixels": sum(r["across_pixels"] for r in per_gap.values())}
 
 
 def _kind_metrics(m: _Matched, scaled: list[np.ndarray], scale: float, chosen: np.ndarray, gaps) -> dict:

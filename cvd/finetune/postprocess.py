@@ -123,7 +123,7 @@ def fuse_views(depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tenso
                     agree = valid & ((z - depth[a]).abs() <= tolerance * depth[a])
                     total[a] += torch.where(agree, z, 0.0)
                     count[a] += agree.float()
-        depth = total / count
+        depth = total.div_(count)
     return depth, round(float(count.mean()), 3)
 
 
@@ -137,7 +137,9 @@ def fuse_views_in_chunks(depth: np.ndarray, out: np.ndarray, K: torch.Tensor, ca
     for lo in range(0, n, chunk_frames):
         hi = min(lo + chunk_frames, n)
         a, b = max(0, lo - margin), min(n, hi + margin)
-        fused, mean_views = fuse_views(torch.from_numpy(np.array(depth[a:b])), K[a:b], cam_from_world[a:b],
+        part = np.asarray(depth[a:b], np.float32)  # a writable memory map is read in place
+        part = torch.from_numpy(part if part.flags.writeable else part.copy())
+        fused, mean_views = fuse_views(part, K[a:b], cam_from_world[a:b],
                                        max_gap, tolerance, rounds)
         out[lo:hi] = fused[lo - a:hi - a].numpy()
         views += mean_views * (hi - lo)

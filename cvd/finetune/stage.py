@@ -178,6 +178,7 @@ def fine_tune_window(model: DepthNet, params: list, rec: Reconstruction, store: 
     setup = TrainingSetup(model, params, opt, clip, prior.scale, autocast_dtype(cfg.precision, device), cfg)
     train(setup, state, targets, checkpoint, progress)
     del targets  # (N, H, W) maps, not needed for the final depth
+    release_free_memory()
     depth, edge_picked = final_depth(model, clip, rec, prior.scale, cfg)
     summary = {"pairs": len(clip.pairs), "epoch_pairs": len(epoch_pair_ids(clip.pairs, cfg.epoch_min_gap)),
                "pairs_dropped": len(clip.dropped), "working_size": list(clip.size),

@@ -79,9 +79,16 @@ def inverse_depth_range(depth: np.ndarray, percentiles: tuple[float, float]) -> 
     return float(lo), float(hi)
 
 
+def depth_sample(depth: np.ndarray) -> np.ndarray:
+    """The valid depths of every 2nd pixel in each direction of (N, H, W) ``depth`` (an array or memory
+    map), 1-D: enough for its percentiles, at a quarter of the memory."""
+    sample = np.asarray(depth[:, ::2, ::2])
+    return sample[sample > 0]
+
+
 def depth_cap(depth: np.ndarray, cfg: ExportConfig) -> float:
     """The farthest depth kept in point clouds and meshes."""
-    return cfg.max_depth if cfg.max_depth is not None else float(np.percentile(depth[depth > 0], cfg.max_depth_percentile))
+    return cfg.max_depth if cfg.max_depth is not None else float(np.percentile(depth_sample(depth), cfg.max_depth_percentile))
 
 
 def frame_points(depth: np.ndarray, image: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, cap: float,
@@ -103,10 +110,10 @@ def point_cloud(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, c
                 frames: range | None = None, normals: bool = False) -> o3d.geometry.PointCloud:
     """Coloured world-frame point cloud fused over ``frames`` (every ``frame_stride``-th by default) of
     (N, H, W) depth and (H, W, 3) uint8 frames: voxel down-sampling (``POINT_CLOUD_CHUNK`` frames at a
-    time, then of their union), then statistical outlier removal."""
+    time, each joined to the cloud so far and down-sampled again), then statistical outlier removal."""
     cap = depth_cap(depth, cfg)
     frames = frames if frames is not None else range(0, len(depth), cfg.frame_stride)
-    voxel = cfg.voxel_size if cfg.voxel_size is not None else float(np.median(depth[depth > 0])) / 256
+    voxel = cfg.voxel_size if cfg.voxel_size is not None else float(np.median(depth_sample(depth))) / 256
     cloud = o3d.geometry.PointCloud()
     for start in range(0, len(frames), POINT_CLOUD_CHUNK):
         parts = [frame_points(depth[k], images[k], cameras.frames[k].K, cameras.frames[k].cam_from_world, cap,
@@ -114,10 +121,9 @@ def point_cloud(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, c
         part = o3d.geometry.PointCloud()
         part.points = o3d.utility.Vector3dVector(np.concatenate([p for p, _ in parts]))
         part.colors = o3d.utility.Vector3dVector(np.concatenate([c for _, c in parts]))
-        cloud += _voxel_down_sample(part, voxel)
+        cloud = _voxel_down_sample(cloud + _voxel_down_sample(part, voxel), voxel)  # bounded by the scene's voxels
     if len(cloud.points) == 0:
         return cloud
-    cloud = _voxel_down_sample(cloud, voxel)
     if cfg.outlier_neighbors > 0 and len(cloud.points) > cfg.outlier_neighbors:
         cloud, _ = cloud.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std)
     if normals:
@@ -142,7 +148,7 @@ def tsdf_mesh(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, cfg
     (Open3D 0.20's legacy ``ScalableTSDFVolume`` returned empty meshes here, even for a flat wall.)
     """
     cap = depth_cap(depth, cfg)
-    voxel = voxel or float(np.median(depth[depth > 0])) / 128
+    voxel = voxel or float(np.median(depth_sample(depth))) / 128
     frames = frames if frames is not None else range(0, len(depth), cfg.frame_stride)
     grid = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3d.core.float32,) * 3, attr_channels=(1, 1, 3),
@@ -385,6 +391,6 @@ def export_geometry(result_dir: Path, req: GeometryExport, cfg: ExportConfig) ->
         write_geometry(path, geometry)
         written.append(path)
     if req.preview is not None:
-        render_preview(geometry, cameras, float(np.median(depth[depth > 0])), req.preview)
+        render_preview(geometry, cameras, float(np.median(depth_sample(depth))), req.preview)
         written.append(req.preview)
     return written

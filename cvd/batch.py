@@ -195,7 +195,7 @@ def _row(out_dir: Path, clip: Clip, status: dict) -> dict:
     report = ResultFolder(out_dir / clip.output).read_report() if status.get("status") in ("complete", "skipped") else None
     if report:
         st = report.get("stages", {})
-        row["frames"] = st.get("frames", {}).get("frames", "")
+        row["frames"] = st.get("export", {}).get("frames") or st.get("frames", {}).get("frames", "")  # with in-between frames
         row["registered"] = st.get("sfm", {}).get("registered", "")
         ft = st.get("finetune", {})
         if ft:

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .cache import STAGES
-from .device import cpu_instruction_set, cpu_model
+from .device import cpu_instruction_set, cpu_model, proc_status_mb
 from .errors import CvdError
 from .metrics import evaluate
 from .models import PRIORS
@@ -340,11 +340,11 @@ def prior_speed(name: str, weights: Path | None, untrained: bool = False, batch:
 
 
 def _proc_status_mb(field: str) -> float:
-    """A memory figure of this process from /proc/self/status (VmRSS: now, VmHWM: peak), in MB."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1]) / 1024
-    raise CvdError(f"/proc/self/status has no {field}")
+    """:func:`cvd.device.proc_status_mb`, which the prior's memory figure needs."""
+    mb = proc_status_mb(field)
+    if mb is None:
+        raise CvdError(f"/proc/self/status has no {field}")
+    return mb
 
 
 def prior_speed_in_subprocess(prior: BenchPrior, untrained: bool = False) -> dict:

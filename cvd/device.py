@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 from pathlib import Path
 
@@ -47,13 +48,30 @@ def select_device(name: str = "auto", threads: int = 0) -> torch.device:
     return torch.device(name)
 
 
+@functools.lru_cache(maxsize=1)
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")  # runs ldconfig: once per process
+    return ctypes.CDLL(name) if name else None
+
+
 def release_free_memory() -> None:
     """Hand the C heap's freed pages back to the OS (glibc's ``malloc_trim``; elsewhere nothing):
     a stage's many frame-sized tensors otherwise stay resident after it ends."""
-    name = ctypes.util.find_library("c")
-    libc = ctypes.CDLL(name) if name else None
+    libc = _libc()
     if libc is not None and hasattr(libc, "malloc_trim"):
         libc.malloc_trim(0)
+
+
+def proc_status_mb(field: str) -> float | None:
+    """A memory figure of this process from /proc/self/status (VmRSS: now, VmHWM: peak), in MB;
+    None where there is no such file or field."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
 
 
 def cpu_ticks() -> tuple[int, int] | None:

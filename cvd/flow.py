@@ -14,7 +14,6 @@ vectors fill it in (``fallback``). Stored as ``work/flow/IIIIII_JJJJJJ.npz``
 from __future__ import annotations
 
 import copy
-
 import logging
 import threading
 from concurrent.futures import CancelledError, ThreadPoolExecutor

@@ -17,7 +17,7 @@ import torch
 from . import geometry
 from .errors import CvdError
 from .finetune.windows import window_owners
-from .result import ResultFolder, read_json
+from .result import ResultFolder
 
 CONSISTENCY_GAPS = (1, 4, 16)
 VISIBILITY_TOL = 0.02
@@ -285,18 +285,15 @@ def evaluate(pred_dir, gt_dir, depth: np.ndarray | None = None, gaps=CONSISTENCY
     if not m.keyframe.all():
         out["by_kind"] = {kind: _kind_metrics(m, scaled, errors["scale"], chosen, gaps)
                           for kind, chosen in (("keyframes", m.keyframe), ("inbetween", ~m.keyframe))}
-    windows = _finetune_windows(pred.root)
+    windows = _finetune_windows(pred)
     if len(windows) > 1:
         out["window_seams"] = window_seams(scaled, m, windows, gaps)
     return out
 
 
-def _finetune_windows(root: Path) -> list[range]:
+def _finetune_windows(result: ResultFolder) -> list[range]:
     """The windows of keyframes the result was fine-tuned in, from its report (one, or none without a report)."""
-    path = root / "report.json"
-    if not path.is_file():
-        return []
-    finetune = read_json(path, "run report").get("stages", {}).get("finetune") or {}
+    finetune = (result.read_report() or {}).get("stages", {}).get("finetune") or {}
     return [range(*w["frames"]) for w in finetune.get("windows", [])]
 
 

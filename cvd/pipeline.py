@@ -22,7 +22,8 @@ from pathlib import Path
 
 from . import export, finetune, flow, frames, inbetween, pairs, prior, sfm
 from .cache import STAGES, StageDir, fingerprint
-from .device import check_device_name, cpu_ticks, limit_cpu_threads, machine_summary, release_free_memory, select_device
+from .device import (check_device_name, cpu_ticks, limit_cpu_threads, machine_summary, proc_status_mb,
+                     release_free_memory, select_device)
 from .errors import CvdError
 from .result import ResultFolder, read_image
 
@@ -194,13 +195,8 @@ def _peak_rss_mb() -> float:
     """This process's peak resident memory in MB. Linux's ru_maxrss survives exec, so a ``cvd process``
     started by a large parent (a benchmark, a batch driver) would report the parent's peak: the
     kernel's per-image high-water mark (VmHWM) is read where there is one."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    peak = proc_status_mb("VmHWM")
+    return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _record_stamp(work: Path, stage: str) -> int | None:

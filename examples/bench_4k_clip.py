@@ -58,10 +58,13 @@ def main() -> None:
     ap.add_argument("--size", default="3840x2160")
     ap.add_argument("--fps", type=int, default=30)
     args = ap.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
     clip = args.out / "clip.mp4"
     if not clip.is_file():
-        frames = sorted(p for p in args.frames.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+        frames = sorted(p for p in args.frames.iterdir()
+                        if p.suffix.lower() in (".png", ".jpg", ".jpeg")) if args.frames.is_dir() else []
+        if not frames:
+            ap.error(f"{args.frames} is not a folder of .png/.jpg frames")
+        args.out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         write_clip(frames, clip, tuple(int(v) for v in args.size.split("x")), args.fps, args.minutes * 60)
         print(f"wrote {clip} ({clip.stat().st_size / 2**20:.0f} MiB) in {time.perf_counter() - t0:.0f} s")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass
@@ -42,9 +43,13 @@ class FinetuneResult:
     windows: list[range]  # the keyframes each network was fine-tuned on
     weights: list[Path]  # the fine-tuned network of each window
 
+    @functools.cached_property
+    def _owners(self) -> np.ndarray:
+        return window_owners(self.windows, len(self.depth))
+
     def weights_for(self, keyframe: int) -> Path:
         """The network of the window that owns ``keyframe`` (:func:`window_owners`)."""
-        return self.weights[int(window_owners(self.windows, len(self.depth))[keyframe])]
+        return self.weights[int(self._owners[keyframe])]
 
     @classmethod
     def load(cls, root: Path) -> "FinetuneResult":

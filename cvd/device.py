@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import functools
 import os
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -49,6 +52,26 @@ def select_device(name: str = "auto", threads: int = 0) -> torch.device:
 
 
 @functools.lru_cache(maxsize=1)
+@contextlib.contextmanager
+def task_threads(device: torch.device, tasks: int) -> Iterator[ThreadPoolExecutor | None]:
+    """A pool of one thread per task (at most one per CPU thread) that share torch's CPU threads
+    out between them while the block runs, or None where that cannot help (a GPU, one thread, one
+    task). Small convolutions use several cores badly: two frames' passes side by side in two
+    threads of one core each take a warm-start step 18 % faster than torch's two threads on one
+    pass of both (docs/notes/2026-12-22-warm-start-threads.md)."""
+    threads = torch.get_num_threads()
+    workers = min(threads, tasks)
+    if device.type != "cpu" or workers < 2:
+        yield None
+        return
+    torch.set_num_threads(max(1, threads // workers))
+    try:  # flushing denormals is a per-thread setting (select_device sets it in the main thread)
+        with ThreadPoolExecutor(workers, initializer=torch.set_flush_denormal, initargs=(True,)) as pool:
+            yield pool
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _libc() -> ctypes.CDLL | None:
     name = ctypes.util.find_library("c")  # runs ldconfig: once per process
     return ctypes.CDLL(name) if name else None

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cvd.device import autocast_dtype, native_bf16
+from cvd.device import autocast_dtype, native_bf16, task_threads
 from cvd.errors import CvdError
 from cvd.finetune import FinetuneConfig
 from cvd.finetune.objective import network_depth
@@ -16,7 +16,8 @@ from cvd.finetune.postprocess import (EDGE_MIN_RATIO, depth_edge_extremes, fuse_
                                       pick_edge_depths, sharpen_depth_edges)
 from cvd.finetune.targets import (far_field_bound, fit_inverse_depth, guided_fill, pose_flow_residual,
                                   triangulated_targets)
-from cvd.finetune.trainer import LossSpikeGuard, epoch_pair_ids, warm_start_lr, warm_start_step_count
+from cvd.finetune.trainer import (LossSpikeGuard, epoch_pair_ids, frames_backward, warm_start_lr,
+                                  warm_start_step_count)
 from cvd.geometry import depth_seen_from_other_view, relative_pose, rigid_flow
 from cvd.models.pydnet import PyDNet
 from cvd.pairs import hierarchical_pairs
@@ -379,3 +380,41 @@ def test_bf16_training_pass_gives_float32_depth_near_the_float32_pass_with_gradi
     grads = [p.grad for p in model.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_frames_in_threads_give_the_loss_and_gradient_of_one_pass_over_all_frames():
+    """The warm start runs its frames' passes side by side in threads on a CPU; the optimiser must
+    see the same step as from one batched pass."""
+    torch.manual_seed(0)
+    model = PyDNet()
+    model.add_refiner(8)
+    params = [p for p in model.parameters() if p.requires_grad]
+    images, target = torch.rand(3, 3, 64, 128), torch.rand(3, 64, 128) + 1
+
+    def frame_loss(idx):
+        return (torch.log(network_depth(model, images[idx], 1.0)) - torch.log(target[idx])).abs().mean()
+
+    idx = torch.tensor([2, 0])
+    batched = frames_backward(frame_loss, idx, params, None)
+    expected = [p.grad.clone() for p in params]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with task_threads(torch.device("cpu"), 2) as pool:
+            assert pool is not None and torch.get_num_threads() == 1
+            split = frames_backward(frame_loss, idx, params, pool)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.allclose(split, batched, rtol=1e-5)
+    for p, g in zip(params, expected):
+        assert torch.allclose(p.grad, g, rtol=1e-3, atol=1e-7)
+        assert p.grad.stride() == p.stride()  # fused Adam reads gradient and weight in one memory order
+    assert sum(float(g.abs().sum()) for g in expected) > 0
+
+
+def test_task_threads_are_for_several_tasks_on_a_cpu_only():
+    threads = torch.get_num_threads()
+    for device, tasks in ((torch.device("cuda"), 2), (torch.device("cpu"), 1)):
+        with task_threads(device, tasks) as pool:
+            assert pool is None and torch.get_num_threads() == threads

@@ -8,12 +8,15 @@ import copy
 import json
 import math
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..device import task_threads
 from ..errors import EXIT_RECONSTRUCTION, CvdError
 from ..models.base import MAX_DISP, MIN_DISP, DepthNet, freeze_batch_norm
 from ..prior import PriorConfig, load_prior
@@ -188,14 +191,46 @@ def warm_start_lr(step: int, steps: int, peak: float) -> float:
 
 
 def _step(loss: torch.Tensor, opt, params, cfg: FinetuneConfig, where: str) -> None:
-    """One optimiser step, refusing a non-finite loss."""
-    if not torch.isfinite(loss):
-        raise _diverged(f"non-finite loss {where}")
+    """One optimiser step on ``loss``, refusing a non-finite one."""
     opt.zero_grad(set_to_none=True)
     loss.backward()
+    _apply_gradients(loss, opt, params, cfg, where)
+
+
+def _apply_gradients(loss: torch.Tensor, opt, params, cfg: FinetuneConfig, where: str) -> None:
+    """The optimiser step on the gradients in ``params``' ``.grad``, clipped; refuses a non-finite ``loss``."""
+    if not torch.isfinite(loss):
+        raise _diverged(f"non-finite loss {where}")
     if cfg.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
     opt.step()
+
+
+def frames_backward(frame_loss: Callable[[torch.Tensor], torch.Tensor], idx: torch.Tensor, params: list,
+                    pool: ThreadPoolExecutor | None) -> torch.Tensor:
+    """The mean of ``frame_loss`` (a mean over the pixels of the frames it is given) over the frames
+    ``idx``, its gradient written to ``params``' ``.grad``. With a ``pool`` each frame's forward and
+    backward pass runs in a thread of it and the gradients are summed: the same loss and gradient
+    as one pass over all frames (:func:`cvd.device.task_threads` says why)."""
+    if pool is None:
+        loss = frame_loss(idx)
+        for p in params:
+            p.grad = None
+        loss.backward()
+        return loss.detach()
+
+    def one(k: int) -> tuple[torch.Tensor, tuple]:
+        loss = frame_loss(idx[k:k + 1]) / len(idx)
+        return loss.detach(), torch.autograd.grad(loss, params, allow_unused=True)
+
+    parts = list(pool.map(one, range(len(idx))))
+    for n, p in enumerate(params):
+        p.grad = None
+        for _, grads in parts:
+            if grads[n] is not None:  # summed in the parameter's own memory layout, as fused Adam reads it
+                p.grad = torch.zeros_like(p) if p.grad is None else p.grad
+                p.grad.add_(grads[n])
+    return torch.stack([loss for loss, _ in parts]).sum()
 
 
 def epoch_pair_ids(pairs: list[tuple[int, int]], min_gap: int) -> np.ndarray:
@@ -255,21 +290,26 @@ def warm_start(setup: TrainingSetup, state: TrainingState, target: torch.Tensor,
     guard = LossSpikeGuard(model, setup.opt, state.lr_scale, state.restarts)
     t_phase = time.perf_counter()
     done = state.done
-    bar = progress_bar(None, progress, total=steps, initial=done, desc="warm start", unit="step")
-    while done < steps:
-        setup.set_lr(warm_start_lr(done, steps, cfg.warm_start_lr * model.warm_start_lr_scale * guard.lr_scale))
-        frames = state.rng.choice(N, size=min(cfg.warm_start_batch, N), replace=False)
-        idx = torch.from_numpy(frames).to(clip.device)
+    batch = min(cfg.warm_start_batch, N)
+
+    def frame_loss(idx: torch.Tensor) -> torch.Tensor:
         depth = network_depth(model, clip.images[idx], setup.scale, setup.dtype)
-        loss = (weight[idx] * (torch.log(depth) - log_target[idx]).abs()).mean()
-        _step(loss, setup.opt, setup.params, cfg, f"at warm-start step {done}")
-        value = loss.item()
-        done = guard.update(value, done + 1)
-        bar.set_postfix(loss=f"{value:.4f}", refresh=False)  # update() redraws, at the bar's own rate
-        bar.update(done - bar.n)
-        if done % CHECKPOINT_EVERY == 0 or done == steps:
-            state.done, state.lr_scale, state.restarts = done, guard.lr_scale, guard.restarts
-            checkpoint.save(model, setup.opt, state)
+        return (weight[idx] * (torch.log(depth) - log_target[idx]).abs()).mean()
+
+    bar = progress_bar(None, progress, total=steps, initial=done, desc="warm start", unit="step")
+    with task_threads(clip.device, batch) as pool:
+        while done < steps:
+            setup.set_lr(warm_start_lr(done, steps, cfg.warm_start_lr * model.warm_start_lr_scale * guard.lr_scale))
+            idx = torch.from_numpy(state.rng.choice(N, size=batch, replace=False)).to(clip.device)
+            loss = frames_backward(frame_loss, idx, setup.params, pool)
+            _apply_gradients(loss, setup.opt, setup.params, cfg, f"at warm-start step {done}")
+            value = loss.item()
+            done = guard.update(value, done + 1)
+            bar.set_postfix(loss=f"{value:.4f}", refresh=False)  # update() redraws, at the bar's own rate
+            bar.update(done - bar.n)
+            if done % CHECKPOINT_EVERY == 0 or done == steps:
+                state.done, state.lr_scale, state.restarts = done, guard.lr_scale, guard.restarts
+                checkpoint.save(model, setup.opt, state)
     bar.close()
     state.history.append({"phase": "warm_start", "losses": setup.losses(),
                           "triangulated_fraction": float(trusted.float().mean()), "restarts": guard.restarts,

@@ -56,9 +56,9 @@ def select_device(name: str = "auto", threads: int = 0) -> torch.device:
 def task_threads(device: torch.device, tasks: int) -> Iterator[ThreadPoolExecutor | None]:
     """A pool of one thread per task (at most one per CPU thread) that share torch's CPU threads
     out between them while the block runs, or None where that cannot help (a GPU, one thread, one
-    task). Small convolutions use several cores badly: two frames' passes side by side in two
-    threads of one core each take a warm-start step 18 % faster than torch's two threads on one
-    pass of both (docs/notes/2026-12-22-warm-start-threads.md)."""
+    task). Small convolutions use several cores badly: on 2 AVX2 cores the warm start ran 17-22 %
+    shorter with its two frames' passes side by side, a thread each, than with torch's two threads
+    on one pass of both (docs/notes/2026-12-22-warm-start-threads.md)."""
     threads = torch.get_num_threads()
     workers = min(threads, tasks)
     if device.type != "cpu" or workers < 2:

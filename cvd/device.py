@@ -51,7 +51,6 @@ def select_device(name: str = "auto", threads: int = 0) -> torch.device:
     return torch.device(name)
 
 
-@functools.lru_cache(maxsize=1)
 @contextlib.contextmanager
 def task_threads(device: torch.device, tasks: int) -> Iterator[ThreadPoolExecutor | None]:
     """A pool of one thread per task (at most one per CPU thread) that share torch's CPU threads
@@ -72,6 +71,7 @@ def task_threads(device: torch.device, tasks: int) -> Iterator[ThreadPoolExecuto
         torch.set_num_threads(threads)
 
 
+@functools.lru_cache(maxsize=1)
 def _libc() -> ctypes.CDLL | None:
     name = ctypes.util.find_library("c")  # runs ldconfig: once per process
     return ctypes.CDLL(name) if name else None

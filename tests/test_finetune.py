@@ -413,8 +413,15 @@ def test_frames_in_threads_give_the_loss_and_gradient_of_one_pass_over_all_frame
     assert sum(float(g.abs().sum()) for g in expected) > 0
 
 
-def test_task_threads_are_for_several_tasks_on_a_cpu_only():
+def test_task_threads_are_for_several_tasks_on_a_cpu_only_and_open_anew_each_time():
     threads = torch.get_num_threads()
     for device, tasks in ((torch.device("cuda"), 2), (torch.device("cpu"), 1)):
         with task_threads(device, tasks) as pool:
             assert pool is None and torch.get_num_threads() == threads
+    torch.set_num_threads(2)
+    try:
+        for _ in range(2):  # a clip in windows runs one warm start after another in one process
+            with task_threads(torch.device("cpu"), 2) as pool:
+                assert pool.submit(torch.get_num_threads).result() == 1
+    finally:
+        torch.set_num_threads(threads)

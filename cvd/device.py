@@ -55,7 +55,7 @@ def select_device(name: str = "auto", threads: int = 0) -> torch.device:
 def task_threads(device: torch.device, tasks: int) -> Iterator[ThreadPoolExecutor | None]:
     """A pool of one thread per task (at most one per CPU thread) that share torch's CPU threads
     out between them while the block runs, or None where that cannot help (a GPU, one thread, one
-    task). Small convolutions use several cores badly: on 2 AVX2 cores the warm start ran 17-22 %
+    task). Small convolutions use several cores badly: on 2 AVX2 cores the warm start ran 17-23 %
     shorter with its two frames' passes side by side, a thread each, than with torch's two threads
     on one pass of both (docs/notes/2026-12-22-warm-start-threads.md)."""
     threads = torch.get_num_threads()

@@ -79,16 +79,22 @@ def inverse_depth_range(depth: np.ndarray, percentiles: tuple[float, float]) -> 
     return float(lo), float(hi)
 
 
-def depth_sample(depth: np.ndarray) -> np.ndarray:
-    """The valid depths of every 2nd pixel in each direction of (N, H, W) ``depth`` (an array or memory
-    map), 1-D: enough for its percentiles, at a quarter of the memory."""
+@dataclass(frozen=True)
+class DepthLevels:
+    """Clip-wide depth levels the geometry exports scale with (:func:`depth_levels`)."""
+
+    median: float
+    cap: float  # the farthest depth kept in point clouds and meshes
+
+
+def depth_levels(depth: np.ndarray, cfg: ExportConfig) -> DepthLevels:
+    """The median and the cap (``max_depth``, else the ``max_depth_percentile``-th percentile) of the
+    valid depths of every 2nd pixel in each direction of (N, H, W) ``depth`` (an array or memory map):
+    enough for its percentiles, at a quarter of the memory."""
     sample = np.asarray(depth[:, ::2, ::2])
-    return sample[sample > 0]
-
-
-def depth_cap(depth: np.ndarray, cfg: ExportConfig) -> float:
-    """The farthest depth kept in point clouds and meshes."""
-    return cfg.max_depth if cfg.max_depth is not None else float(np.percentile(depth_sample(depth), cfg.max_depth_percentile))
+    valid = sample[sample > 0]
+    median, cap = np.percentile(valid, [50, cfg.max_depth_percentile]) if len(valid) else (np.nan, np.nan)
+    return DepthLevels(float(median), cfg.max_depth if cfg.max_depth is not None else float(cap))
 
 
 def frame_points(depth: np.ndarray, image: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, cap: float,
@@ -107,13 +113,16 @@ POINT_CLOUD_CHUNK = 16  # frames unprojected and down-sampled together, which bo
 
 
 def point_cloud(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, cfg: ExportConfig,
-                frames: range | None = None, normals: bool = False) -> o3d.geometry.PointCloud:
+                frames: range | None = None, normals: bool = False,
+                levels: DepthLevels | None = None) -> o3d.geometry.PointCloud:
     """Coloured world-frame point cloud fused over ``frames`` (every ``frame_stride``-th by default) of
     (N, H, W) depth and (H, W, 3) uint8 frames: voxel down-sampling (``POINT_CLOUD_CHUNK`` frames at a
-    time, each joined to the cloud so far and down-sampled again), then statistical outlier removal."""
-    cap = depth_cap(depth, cfg)
+    time, each joined to the cloud so far and down-sampled again), then statistical outlier removal.
+    ``levels``: the clip's :func:`depth_levels`, computed here when not given."""
+    levels = levels or depth_levels(depth, cfg)
+    cap = levels.cap
     frames = frames if frames is not None else range(0, len(depth), cfg.frame_stride)
-    voxel = cfg.voxel_size if cfg.voxel_size is not None else float(np.median(depth_sample(depth))) / 256
+    voxel = cfg.voxel_size if cfg.voxel_size is not None else levels.median / 256
     cloud = o3d.geometry.PointCloud()
     for start in range(0, len(frames), POINT_CLOUD_CHUNK):
         parts = [frame_points(depth[k], images[k], cameras.frames[k].K, cameras.frames[k].cam_from_world, cap,
@@ -140,15 +149,18 @@ def _voxel_down_sample(cloud: o3d.geometry.PointCloud, voxel: float) -> o3d.geom
 
 
 def tsdf_mesh(depth: np.ndarray, images: list[np.ndarray], cameras: Cameras, cfg: ExportConfig,
-              frames: range | None = None, voxel: float | None = None) -> o3d.geometry.TriangleMesh:
+              frames: range | None = None, voxel: float | None = None,
+              levels: DepthLevels | None = None) -> o3d.geometry.TriangleMesh:
     """Triangle mesh by TSDF fusion of the depth maps and marching cubes, with vertex colours.
 
     Open3D's sparse voxel-block grid; voxel: None = median depth / 128; truncation 4 voxels;
-    depth beyond the cap is ignored; a vertex needs weight from 3 frames (fewer if fewer are fused).
+    depth beyond the cap is ignored; a vertex needs weight from 3 frames (fewer if fewer are fused);
+    ``levels``: the clip's :func:`depth_levels`, computed here when not given.
     (Open3D 0.20's legacy ``ScalableTSDFVolume`` returned empty meshes here, even for a flat wall.)
     """
-    cap = depth_cap(depth, cfg)
-    voxel = voxel or float(np.median(depth_sample(depth))) / 128
+    levels = levels or depth_levels(depth, cfg)
+    cap = levels.cap
+    voxel = voxel or levels.median / 128
     frames = frames if frames is not None else range(0, len(depth), cfg.frame_stride)
     grid = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3d.core.float32,) * 3, attr_channels=(1, 1, 3),
@@ -369,8 +381,9 @@ def export_geometry(result_dir: Path, req: GeometryExport, cfg: ExportConfig) ->
 
         depth, cameras = depth * np.float32(req.scale), scale_cameras(cameras, req.scale)
     written = []
+    levels = depth_levels(depth, cfg)  # once for every frame's cloud and the preview
     if req.format == "mesh":
-        geometry = tsdf_mesh(depth, images, cameras, cfg, selected, req.tsdf_voxel)
+        geometry = tsdf_mesh(depth, images, cameras, cfg, selected, req.tsdf_voxel, levels)
         path = req.out or result.root / "mesh.ply"
         if path.suffix not in (".ply", ".obj"):
             raise CvdError(f"a mesh is written as .ply or .obj, not {path.suffix or 'no suffix'}", hint="e.g. --out mesh.obj")
@@ -379,18 +392,18 @@ def export_geometry(result_dir: Path, req: GeometryExport, cfg: ExportConfig) ->
     elif req.per_frame:
         folder = req.out or result.root / "pointclouds"
         for k in selected:
-            geometry = point_cloud(depth, images, cameras, cfg, range(k, k + 1), req.normals)
+            geometry = point_cloud(depth, images, cameras, cfg, range(k, k + 1), req.normals, levels)
             path = folder / f"{cameras.frames[k].name}.{req.format}"
             write_geometry(path, geometry)
             written.append(path)
     else:
-        geometry = point_cloud(depth, images, cameras, cfg, selected, req.normals)
+        geometry = point_cloud(depth, images, cameras, cfg, selected, req.normals, levels)
         path = req.out or result.root / f"pointcloud.{req.format}"
         if path.suffix != f".{req.format}":
             raise CvdError(f"--out {path} does not end in .{req.format}", hint=f"name the file *.{req.format}")
         write_geometry(path, geometry)
         written.append(path)
     if req.preview is not None:
-        render_preview(geometry, cameras, float(np.median(depth_sample(depth))), req.preview)
+        render_preview(geometry, cameras, levels.median, req.preview)
         written.append(req.preview)
     return written

@@ -22,7 +22,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -121,13 +121,16 @@ def _render(clip: BenchClip | RgbdClip, suite: BenchSuite, gt: Path) -> None:
 
 
 def prior_folder(run: Path, dst: Path) -> Path:
-    """The prior stage's depth (SfM units) of a run as a result folder."""
+    """The prior stage's depth (SfM units) of a run's keyframes as a result folder (the prior has no
+    depth for the frames between keyframes)."""
     if dst.exists():
         shutil.rmtree(dst)
     dst.mkdir(parents=True)
     prior = ResultFolder(dst)
-    shutil.copy(run / "cameras.json", prior.cameras_path)
-    for f, d in zip(ResultFolder(run).read_cameras().frames, np.load(run / "work" / "prior" / "depth.npy")):
+    cameras = ResultFolder(run).read_cameras()
+    keyframes = replace(cameras, frames=[f for f in cameras.frames if f.keyframe])
+    prior.write_cameras(keyframes)
+    for f, d in zip(keyframes.frames, np.load(run / "work" / "prior" / "depth.npy", mmap_mode="r"), strict=True):
         prior.write_depth(f.name, d)
     return dst
 

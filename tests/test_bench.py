@@ -97,3 +97,20 @@ def test_bench_real_suite_cuts_an_rgbd_folder_into_clips_and_scores_each(tmp_pat
     assert "| s2_00000 | fast |" in (out / "results.md").read_text()
     assert main(["bench", "--suite", "real", "--out", str(out)]) == 2
     assert "--suite real needs --data DIR" in capsys.readouterr().err
+
+
+def test_the_prior_row_holds_the_keyframes_its_stage_gave_depth(tmp_path):
+    """Frames between keyframes get depth from the fine-tuned network only; the prior's result folder
+    must not list them, or scoring it fails on their missing depth."""
+    import numpy as np
+
+    from cvd.result import Cameras, FrameCamera, ResultFolder
+
+    run = ResultFolder(tmp_path / "run")
+    (run.root / "work" / "prior").mkdir(parents=True)
+    frames = [FrameCamera(f"{k:06d}", k, k / 30, np.eye(3), np.eye(4), keyframe=k != 1) for k in range(3)]
+    run.write_cameras(Cameras(8, 6, "sfm", frames))
+    np.save(run.root / "work" / "prior" / "depth.npy", np.stack([np.full((6, 8), 1.0 + k, np.float32) for k in (0, 2)]))
+    prior = ResultFolder(bench.prior_folder(run.root, tmp_path / "prior"))
+    assert prior.read_cameras().names == ["000000", "000002"]
+    assert float(prior.read_depth("000002").mean()) == 3.0

@@ -9,6 +9,7 @@ import open3d as o3d
 import pytest
 import torch
 
+from cvd.bench import prior_folder
 from cvd.errors import EXIT_RECONSTRUCTION, EXIT_USAGE, CvdError
 from cvd.finetune import stage as finetune_stage
 from cvd.metrics import evaluate
@@ -32,17 +33,6 @@ def clip_run(tmp_path_factory):
     gt = render_clip(SynthConfig(scene="room", frames=16, width=320, height=180, seed=77), root / "gt", progress=False)
     result = process(gt.frames_dir, root / "out", _fast_config(), progress=False)
     return gt, result
-
-
-def _prior_folder(result, dst) -> ResultFolder:
-    """The prior stage's depth (SfM units) as a result folder, for comparison."""
-    prior = ResultFolder(dst)
-    prior.root.mkdir()
-    shutil.copy(result.out / "cameras.json", prior.cameras_path)
-    cams = ResultFolder(result.out).read_cameras()
-    for f, d in zip(cams.frames, np.load(result.out / "work" / "prior" / "depth.npy")):
-        prior.write_depth(f.name, d)
-    return prior
 
 
 def test_outputs_follow_the_format(clip_run):
@@ -71,7 +61,7 @@ def test_finetuning_lowers_loss_and_improves_depth(clip_run, tmp_path):
     assert ft["final"]["total"] < 0.8 * ft["initial"]["total"]
     assert [h["phase"] for h in ft["history"]] == ["prior", "warm_start", "epoch", "epoch", "final"]
     assert 0 < ft["epoch_pairs"] < ft["pairs"]  # the epochs leave out the gap-1 pairs (finetune.epoch_min_gap)
-    prior = evaluate(_prior_folder(result, tmp_path / "prior").root, gt.root)
+    prior = evaluate(prior_folder(result.out, tmp_path / "prior"), gt.root)
     final = evaluate(result.out, gt.root)
     assert final["consistency"]["mean"] < 0.7 * prior["consistency"]["mean"]
     assert final["depth"]["sequence"]["abs_rel"] < prior["depth"]["sequence"]["abs_rel"]
@@ -247,7 +237,7 @@ def test_the_other_priors_fine_tune(clip_run, tmp_path, name):
     # untrained, the prior is nearly constant depth: a low geometric loss on this short-baseline clip, which
     # fine-tuning must not blow up (measured 0.558 -> 0.570 lapdepth-lite, -> 0.285 fastmde) ...
     assert ft["final"]["total"] < 1.2 * ft["initial"]["total"]
-    prior = evaluate(_prior_folder(run, tmp_path / "prior").root, gt.root)["depth"]["sequence"]["abs_rel"]
+    prior = evaluate(prior_folder(run.out, tmp_path / "prior"), gt.root)["depth"]["sequence"]["abs_rel"]
     # ... while the depth itself gets much better (measured AbsRel 0.137 -> 0.097 lapdepth-lite, whose 96x54
     # working frames are resized to 96x48; when the priors padded: -> 0.065 lapdepth-lite, -> 0.031 fastmde)
     assert evaluate(out, gt.root)["depth"]["sequence"]["abs_rel"] < 0.75 * prior

@@ -152,7 +152,7 @@ PROCESS_OPTIONS = {
     "end": ("frames", "end"), "sfm_long_side": ("frames", "sfm_long_side"),
     "depth_long_side": ("frames", "depth_long_side"), "keyframes": ("frames", "long_clip_frames"),
     "camera_model": ("sfm", "camera_model"), "intrinsics": ("sfm", "intrinsics"), "fov": ("sfm", "initial_fov"), "mapper": ("sfm", "mapper"),
-    "matching": ("sfm", "matching"), "mask_dir": ("sfm", "mask_dir"),
+    "poses": ("sfm", "poses"), "matching": ("sfm", "matching"), "mask_dir": ("sfm", "mask_dir"),
     "max_gap": ("pairs", "max_gap"), "flow_method": ("flow", "method"), "dis_preset": ("flow", "dis_preset"),
     "prior": ("prior", "name"), "weights": ("prior", "weights"),
     "epochs": ("finetune", "epochs"), "lr": ("finetune", "lr"), "resolution": ("finetune", "resolution"),
@@ -202,6 +202,19 @@ def _focal_lines(focal) -> list[str]:
         lines.append(f"  warning     the clip does not pin down the focal length (9 in 10 of its points are seen from "
                      f"directions under {focal.parallax_deg:.1f} deg apart); {used}. A wrong focal length distorts "
                      "depth and shape: pass --intrinsics fx,fy,cx,cy (or --fov DEG) if you know the camera")
+    return lines
+
+
+def _poses_lines(sfm) -> list[str]:
+    """Where the poses came from when not from COLMAP (a :class:`cvd.report.SfmSummary`), and a warning
+    for a camera that only turns."""
+    if sfm.poses != "flow":
+        return []
+    why = f"COLMAP failed: {sfm.colmap_failure}" if sfm.colmap_failure else "--poses flow"
+    lines = [f"  poses       from the optical flow ({why})"]
+    if sfm.rotation_only:
+        lines.append("  warning     the camera only turns (its translation moves points by under 1 px), so depth cannot "
+                     "be seen from motion: the depth is the prior's, fine-tuned for consistency between frames only")
     return lines
 
 
@@ -262,7 +275,7 @@ def summary_text(report: dict, out: Path) -> str:
     if r.sfm:
         lines.append(f"  frames      {r.frames} at {r.depth_size[0]}x{r.depth_size[1]}, "
                      f"registered {r.sfm.registered}, sparse points {r.sfm.points}")
-        lines += _focal_lines(r.sfm.focal) + _cut_path_lines(r.sfm)
+        lines += _poses_lines(r.sfm) + _focal_lines(r.sfm.focal) + _cut_path_lines(r.sfm)
     if r.pose_confidence is not None:
         lines += _pose_confidence_lines(r.pose_confidence)
     if r.finetune:
@@ -577,6 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     s(g, "depth_long_side", type=int)
     s(g, "keyframes", type=int)
     g = p.add_argument_group("structure from motion")
+    s(g, "poses", choices=["colmap", "flow", "auto"])
     s(g, "camera_model", choices=["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
     s(g, "intrinsics", type=_intrinsics, metavar="FX,FY,CX,CY")
     s(g, "fov", type=float, metavar="DEG")

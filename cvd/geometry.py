@@ -213,6 +213,13 @@ def matrix_from_quaternion(q: np.ndarray) -> np.ndarray:
     ])
 
 
+def fov_intrinsics(size: tuple[int, int], fov_deg: float) -> np.ndarray:
+    """(3, 3) pinhole K of a ``size`` (W, H) image whose long side spans ``fov_deg`` degrees."""
+    W, H = size
+    f = 0.5 * max(W, H) / np.tan(np.radians(fov_deg) / 2)
+    return np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]])
+
+
 def rescale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
     """(3, 3) K of an image resized from ``src_size`` to ``dst_size`` (W, H), pixel centres at integers."""
     sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]

@@ -67,8 +67,13 @@ def select_pairs(rec: Reconstruction, cfg: PairsConfig, root: Path) -> dict:
     seen = [rec.points_seen_by(k) for k in range(len(frames))]
     candidates = hierarchical_pairs(len(frames), cfg.max_gap)
     kept, ratios = [], []
+    # poses from the flow lift their points pair by pair, so shared points say nothing about overlap there:
+    # the flow stage's consistency checks alone decide (cvd/flow_poses.py)
+    by_points = rec.summary.get("poses") != "flow"
     for i, j in candidates:
-        if frames[i].registered and frames[j].registered:
+        if not by_points:
+            r = float("nan")
+        elif frames[i].registered and frames[j].registered:
             r = overlap_ratio(seen[i], seen[j])
             if r < cfg.min_overlap:
                 continue

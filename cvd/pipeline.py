@@ -20,7 +20,7 @@ import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from . import export, finetune, flow, frames, inbetween, pairs, prior, sfm
+from . import export, finetune, flow, flow_poses, frames, inbetween, pairs, prior, sfm
 from .cache import STAGES, StageDir, fingerprint
 from .device import (check_device_name, cpu_ticks, limit_cpu_threads, machine_summary, proc_status_mb,
                      release_free_memory, select_device)
@@ -254,8 +254,10 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
     t_start, ticks_start = time.perf_counter(), cpu_ticks()
     fr, key = timed("frames", lambda: frames.run(input_path, work, config.frames, progress))
     summaries["frames"] = {"frames": len(fr.frames), "depth_size": fr.depth_size, "sfm_size": fr.sfm_size}
+    device = select_device(config.device, config.threads) if wanted("prior") or config.sfm.poses != "colmap" else None
     if wanted("sfm"):
-        rec, key = timed("sfm", lambda: sfm.run(fr, work, config.sfm, key, config.threads))
+        rec, key = timed("sfm", lambda: sfm.run(fr, work, config.sfm, key, config.threads,
+                                                *_poses_from_flow(fr, config, device)))
         summaries["sfm"] = rec.summary
         _export_frames_and_cameras(rec, result)
     if wanted("pairs"):
@@ -265,7 +267,6 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         store, key = timed("flow", lambda: flow.run(rec, pair_list, work, config.flow, key, progress, config.threads))
         summaries["flow"] = {"pairs": len(store.pairs), "pose_confidence": store.pose_confidence(rec.cameras.frames)}
     if wanted("prior"):
-        device = select_device(config.device, config.threads)
         prior_depth, prior_key = timed("prior", lambda: prior.run(rec, work, config.prior, key, device, progress))
         summaries["prior"] = prior_depth.summary
     if wanted("finetune"):
@@ -290,7 +291,7 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
         "stages": summaries, "seconds": times, "total_seconds": round(time.perf_counter() - t_start, 3),
         "cpu_seconds": cpu_times, "peak_rss_mb": peak,
     }
-    report["machine"] = machine_summary(device if wanted("prior") else None)
+    report["machine"] = machine_summary(device)
     ticks_end = cpu_ticks()
     if ticks_start and ticks_end and ticks_end[1] > ticks_start[1]:
         report["cpu_steal_share"] = round((ticks_end[0] - ticks_start[0]) / (ticks_end[1] - ticks_start[1]), 4)
@@ -299,6 +300,20 @@ def process(input_path, out, config: ProcessConfig | None = None, stop_after: st
                              "point_cloud": "pointcloud.ply", "cameras": "cameras.json"}
     result.write_report(report)
     return Result(out, report)
+
+
+def _poses_from_flow(fr: frames.Frames, config: ProcessConfig, device) -> tuple:
+    """The SfM stage's fallback (:func:`cvd.flow_poses.reconstruct` with the prior network) and the
+    settings it reads beyond the stage's own, or (None, None) where ``sfm.poses`` is "colmap"."""
+    if config.sfm.poses == "colmap":
+        return None, None
+
+    def depth_of(images):
+        model, _ = prior.load_prior(config.prior.weights, device, config.prior.name)
+        return prior.predict_depth(model, images, config.prior.batch_size)
+
+    return (lambda root: flow_poses.reconstruct(fr, config.sfm, config.flow, depth_of, root),
+            {"prior": asdict(config.prior), "flow": asdict(config.flow)})
 
 
 def _clip_fps(cameras: list) -> float:

@@ -18,6 +18,9 @@ class SfmSummary:
     focal: FocalCheck | None = None
     path_breaks: list[str] = field(default_factory=list)  # frames at which the camera path jumps
     cut_off: list[str] = field(default_factory=list)  # frames dropped off the path's longest piece
+    poses: str = "colmap"  # where the poses came from: "colmap" or "flow" (cvd/flow_poses.py)
+    colmap_failure: str | None = None  # why COLMAP's map was not used (sfm.poses "auto")
+    rotation_only: bool = False  # poses from the flow of a camera that only turns
 
 
 @dataclass
@@ -109,7 +112,8 @@ class RunSummary:
 def _sfm(sfm: dict) -> SfmSummary:
     focal = sfm.get("focal")
     return SfmSummary(sfm["registered"], sfm["points"], FocalCheck(**focal) if focal else None,
-                      sfm.get("path_breaks", []), sfm.get("cut_off", []))
+                      sfm.get("path_breaks", []), sfm.get("cut_off", []), sfm.get("poses", "colmap"),
+                      sfm.get("colmap_failure"), sfm.get("flow_poses", {}).get("rotation_only", False))
 
 
 def _finetune(ft: dict) -> FinetuneSummary:

@@ -24,6 +24,8 @@ import pycolmap  # isort: skip
 import logging
 import shutil
 import time
+from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -33,7 +35,7 @@ from .cache import Stage
 from .device import cpu_threads
 from .errors import EXIT_RECONSTRUCTION, CvdError, check_settings
 from .frames import Frames
-from .geometry import matrix_from_quaternion, quaternion_from_matrix, rescale_intrinsics
+from .geometry import fov_intrinsics, matrix_from_quaternion, quaternion_from_matrix, rescale_intrinsics
 from .result import Cameras, FrameCamera, read_json, write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -45,6 +47,7 @@ MAPPERS = ("incremental", "global")
 # asked for: with the camera held fixed, pycolmap 4.2.1's incremental mapper registered 4 of the
 # 60 frames of orbit 502, the global mapper all 60 (0.04 deg).
 WEAK_FOCAL = ("fov", "keep")
+POSES = ("colmap", "flow", "auto")
 MATCHING = ("auto", "exhaustive", "sequential")
 # Sequential matching is a plain sliding window. COLMAP's quadratic overlap (pairs at gaps 2^k
 # only, 297 pairs for 60 frames) made GLOMAP fail on the rendered orbit 502: 2.6 deg median
@@ -81,6 +84,10 @@ DEFAULT_TRACKS_PER_VIEW = 600
 class SfmConfig:
     """Structure from motion with pycolmap: features, matching, mapping and the checks on the map."""
 
+    poses: str = "colmap"
+    """Where the camera poses come from: "colmap" (structure from motion), "flow" (optimised with the
+    prior's depth on the dense optical flow, for clips no mapper explains: :mod:`cvd.flow_poses`) or
+    "auto" (COLMAP, and the flow where COLMAP fails with exit code 3)."""
     camera_model: str = "auto"
     """COLMAP model of the one shared camera, or "auto": SIMPLE_RADIAL, and SIMPLE_PINHOLE too where
     that registers too few frames or its distortion is implausible for the frame (docs/pipeline.md)."""
@@ -143,6 +150,8 @@ class SfmConfig:
 
     def validate(self) -> None:
         """Raise CvdError for settings no clip can satisfy (before any stage runs)."""
+        if self.poses not in POSES:
+            raise CvdError(f"unknown poses source {self.poses!r}", hint=f"choose one of {', '.join(POSES)}")
         if self.mapper not in MAPPERS:
             raise CvdError(f"unknown mapper {self.mapper!r}", hint=f"choose one of {', '.join(MAPPERS)}")
         if self.matching not in MATCHING:
@@ -574,9 +583,8 @@ def check_focal(rec, cfg: SfmConfig, frames: Frames) -> FocalCheck:
     determined = parallax >= cfg.min_focal_parallax
     if determined or cfg.weak_focal != "fov":
         return FocalCheck(sfm_px, round(parallax, 2), determined, "sfm", sfm_px)
-    W, H = frames.input_size
-    f = 0.5 * max(W, H) / np.tan(np.radians(cfg.initial_fov) / 2)
-    return FocalCheck(sfm_px, round(parallax, 2), False, "field of view", f, (f, f, (W - 1) / 2, (H - 1) / 2))
+    K = fov_intrinsics(frames.input_size, cfg.initial_fov)
+    return FocalCheck(sfm_px, round(parallax, 2), False, "field of view", K[0, 0], (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
 
 
 def set_camera_params(db: Path, model: str, params) -> None:
@@ -672,26 +680,51 @@ def _cut_path(breaks: list[int], frames: Frames, tried: dict, root: Path) -> Cvd
     )
 
 
-def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: int = 0) -> tuple[Reconstruction, str]:
-    """Run (or reuse) the SfM stage on the frames stage's output; threads: 0 = all cores."""
-    stage = Stage(work, "sfm", cfg, upstream_key)
+def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: int = 0,
+        poses_from_flow: Callable[[Path], dict] | None = None, inputs: dict | None = None) -> tuple[Reconstruction, str]:
+    """Run (or reuse) the SfM stage on the frames stage's output; threads: 0 = all cores.
+    ``poses_from_flow(root)`` writes the stage's folder from the flow (``cfg.poses`` "flow" or "auto",
+    :func:`cvd.flow_poses.reconstruct`); ``inputs``: what else decides its result (the prior, the flow settings)."""
+    stage = Stage(work, "sfm", cfg, upstream_key, inputs)
     check_intrinsics(cfg.intrinsics, frames.input_size)
-    return stage.run(lambda root: reconstruct(frames, cfg, root, threads), Reconstruction.load)
+    if cfg.poses != "colmap" and poses_from_flow is None:
+        raise ValueError(f"sfm.poses {cfg.poses!r} needs poses_from_flow")
+
+    def compute(root: Path) -> dict:
+        if cfg.poses == "flow":
+            return poses_from_flow(root)
+        try:
+            return reconstruct(frames, cfg, root, threads)
+        except CvdError as exc:
+            if cfg.poses != "auto" or exc.code != EXIT_RECONSTRUCTION:
+                raise
+            log.warning("sfm: COLMAP failed (%s); the poses come from the optical flow", exc.message)
+            shutil.rmtree(root)
+            root.mkdir()
+            return {**poses_from_flow(root), "colmap_failure": exc.message}
+
+    return stage.run(compute, Reconstruction.load)
+
+
+@contextmanager
+def quiet_colmap():
+    """COLMAP's errors only, while the block runs. Its INFO lines run to thousands per clip, and its one
+    warning per run ("less than 50 % of cameras have prior focal lengths") is the normal case without
+    --intrinsics; the stage reports what matters (registered frames, reprojection error, camera model)."""
+    logging.getLogger("pycolmap").setLevel(logging.WARNING)
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = level
 
 
 def reconstruct(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> dict:
     """Map the frames with COLMAP and write the reconstruction into ``root``; returns the summary."""
-    logging.getLogger("pycolmap").setLevel(logging.WARNING)
-    level = pycolmap.logging.minloglevel
-    # COLMAP's INFO lines run to thousands per clip, and its one warning per run ("less than 50 % of
-    # cameras have prior focal lengths") is the normal case without --intrinsics; the stage reports
-    # what matters (registered frames, reprojection error, camera model) itself
-    pycolmap.logging.minloglevel = pycolmap.logging.ERROR
-    try:
+    with quiet_colmap():
         # a count, not COLMAP's -1: with -1 it warns about SIFT memory per thread, which frames this small do not need
         rec, mapper, diagnostics = _run_colmap(frames, cfg, root, cpu_threads(threads))
-    finally:
-        pycolmap.logging.minloglevel = level
     n = len(frames.frames)
     n_reg = rec.num_reg_images() if rec is not None else 0
     if n_reg < max(2, cfg.min_registered * n):

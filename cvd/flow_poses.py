@@ -37,7 +37,7 @@ from .sfm import FocalCheck, SfmConfig, pycolmap, quiet_colmap  # cvd/sfm.py imp
 log = logging.getLogger(__name__)
 
 MAX_GAP = 8  # pairs at gaps 1, 2, 4, 8: the consecutive ones start the chain, the longer ones hold it together
-SAMPLE_STRIDE = 8  # one correspondence every this many depth-resolution pixels of consistent flow
+SAMPLE_STRIDE = 16  # one track every this many depth-resolution pixels (docs/notes/2026-12-22-flow-poses.md)
 ROBUST_PX = 1.0  # scale of the Cauchy loss on the reprojection residual
 # Below this median parallax (the pixels the translation moves a point, beyond what the rotation
 # does) depth cannot be seen from motion (docs/notes/2026-12-22-flow-poses.md)
@@ -157,8 +157,12 @@ def bundle_adjust(start: np.ndarray, depth: list[np.ndarray], K: np.ndarray, mat
                                                refine_extra_params=False, print_summary=False)
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = ROBUST_PX
-    with quiet_colmap():
-        pycolmap.bundle_adjustment(rec, options)
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    with quiet_colmap():  # the adjuster itself, not pycolmap.bundle_adjustment: that logs its header at any level
+        pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
     poses = np.tile(np.eye(4), (len(start), 1, 1))
     for k in range(len(start)):
         poses[k, :3] = rec.image(k + 1).cam_from_world().matrix()

@@ -635,8 +635,8 @@ def _check_parallax(db: Path, cfg: SfmConfig, root: Path) -> float:
         raise CvdError(
             f"structure from motion (sfm stage): in {len(fractions)} matched frame pairs a camera rotation alone "
             f"explains {100 * np.median(fractions):.1f} % of the matches (median), so depth cannot be triangulated",
-            hint="the camera barely translates (a pan from one spot); record the clip while moving sideways. "
-                 f"The work folder {root} is kept for inspection",
+            hint="the camera barely translates (a pan from one spot); record the clip while moving sideways, or pass "
+                 f"--poses flow for rotation-only poses and the prior's depth. The work folder {root} is kept for inspection",
             code=EXIT_RECONSTRUCTION,
         )
     return median
@@ -663,7 +663,8 @@ def _fail(n_reg: int, n: int, root: Path) -> CvdError:
         f"structure from motion (sfm stage) registered {n_reg} of {n} frames",
         hint="likely causes: little camera translation (the camera only rotates), too few features "
              "(texture-less or blurry frames) or mostly moving content; try a clip with sideways motion, "
-             f"--mask-dir for moving objects, or --intrinsics. The work folder {root} is kept for inspection",
+             f"--mask-dir for moving objects, --intrinsics, or --poses flow (poses from the optical flow). The work "
+             f"folder {root} is kept for inspection",
         code=EXIT_RECONSTRUCTION,
     )
 
@@ -674,7 +675,7 @@ def _cut_path(breaks: list[int], frames: Frames, tried: dict, root: Path) -> Cvd
         f"structure from motion (sfm stage) put the camera path in pieces: it jumps between frames {where} "
         f"(mappers tried: {', '.join(tried)}), and no piece holds enough of the clip's frames",
         hint="likely causes: parts of the clip that share few features (fast turns, blur); try a slower clip, "
-             "--set sfm.mapper=incremental, or --set sfm.max_path_step=0 to accept the map anyway. "
+             "--poses flow (poses from the optical flow), or --set sfm.max_path_step=0 to accept the map anyway. "
              f"The work folder {root} is kept for inspection",
         code=EXIT_RECONSTRUCTION,
     )

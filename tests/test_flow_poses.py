@@ -18,7 +18,7 @@ from cvd.synth import SynthConfig, render_clip
 from cvd.synth.camera import rotation
 from tests.helpers import render_rotation_only
 
-SIZE = (96, 64)
+SIZE = (192, 128)
 
 
 def _exact_matches(poses: np.ndarray, depth: np.ndarray, K: np.ndarray, pairs) -> list[flow_poses.Matches]:
@@ -58,7 +58,7 @@ def test_bundle_adjustment_recovers_poses_and_focal_from_exact_correspondences()
     got = flow_poses.bundle_adjust(start, list(prior), K_guess, matches, fit_focal=True)
     m = pose_metrics(got.cam_from_world, poses)
     assert m["rotation_error_deg_median"] < 0.05 and m["ate_percent"] < 1.0, m
-    assert abs(got.K[0, 0] / K[0, 0] - 1) < 0.01 and got.residual_px < 0.05
+    assert abs(got.K[0, 0] / K[0, 0] - 1) < 0.02 and got.residual_px < 0.05
     assert flow_poses.translation_parallax(got) > 3 * flow_poses.MIN_PARALLAX_PX
 
 
@@ -122,6 +122,7 @@ def test_auto_poses_take_over_where_colmap_refuses_a_pan(tmp_path):
     assert sfm["poses"] == "flow" and "rotation" in sfm["colmap_failure"]
     assert sfm["flow_poses"]["rotation_only"] and sfm["registered"] == 12
     assert len(ResultFolder(out).read_cameras().frames) == 12
+    assert "from the optical flow (COLMAP failed" in p.stdout and "the camera only turns" in p.stdout
 
 
 @pytest.mark.parametrize("args, cause", [

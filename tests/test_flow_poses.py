@@ -2,6 +2,7 @@
 the whole fallback on rendered clips with the real prior, flow and COLMAP."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -125,13 +126,21 @@ def test_auto_poses_take_over_where_colmap_refuses_a_pan(tmp_path):
     assert "from the optical flow (COLMAP failed" in p.stdout and "the camera only turns" in p.stdout
 
 
-@pytest.mark.parametrize("args, cause", [
-    (["--poses", "flow", "--intrinsics", "100,100,900,20"], "do not fit"),
-    (["--set", "sfm.poses=sideways"], "unknown poses source"),
+@pytest.mark.parametrize("clip, args, cause", [
+    ("pan", ["--poses", "flow", "--intrinsics", "100,100,900,20"], "do not fit"),
+    ("pan", ["--set", "sfm.poses=sideways"], "unknown poses source"),
+    ("two frames", ["--poses", "flow"], "only 2 usable frame(s)"),
+    ("one repeated frame", ["--poses", "flow"], "only 1 usable frame(s)"),
 ])
-def test_bad_input_for_poses_from_flow_exits_2(tmp_path, args, cause):
+def test_bad_input_for_poses_from_flow_exits_2(tmp_path, clip, args, cause):
     frames = render_rotation_only(tmp_path / "pan", n=8)
+    if clip != "pan":
+        for k, path in enumerate(sorted(frames.glob("*.png"))):
+            if clip == "two frames" and k >= 2:
+                path.unlink()
+            elif clip == "one repeated frame" and k > 0:
+                shutil.copyfile(frames / "000000.png", path)
     p = subprocess.run([sys.executable, "-m", "cvd.cli", "process", str(frames), "--out", str(tmp_path / "out"),
                         *args, "--quiet"], capture_output=True, text=True, timeout=300)
     assert p.returncode == 2 and cause in p.stderr, p.stderr
-    assert not (tmp_path / "out" / "report.json").exists()
+    assert "hint:" in p.stderr and not (tmp_path / "out" / "report.json").exists()

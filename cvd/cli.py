@@ -210,7 +210,8 @@ def _poses_lines(sfm) -> list[str]:
     for a camera that only turns."""
     if sfm.poses != "flow":
         return []
-    why = f"COLMAP failed: {sfm.colmap_failure}" if sfm.colmap_failure else "--poses flow"
+    # the cause's first clause; report.json holds COLMAP's whole message
+    why = f"COLMAP failed: {sfm.colmap_failure.split(': ')[0]}" if sfm.colmap_failure else "--poses flow"
     lines = [f"  poses       from the optical flow ({why})"]
     if sfm.rotation_only:
         lines.append("  warning     the camera only turns (its translation moves points by under 1 px), so depth cannot "

@@ -197,8 +197,8 @@ def _focal_lines(focal) -> list[str]:
         return []
     lines = [f"  focal       {focal.px:.0f} px ({'from --intrinsics' if focal.source == 'given' else focal.source})"]
     if not focal.determined:
-        used = (f"used the {focal.px:.0f} px of the field-of-view guess instead of SfM's {focal.sfm_px:.0f} px"
-                if focal.source == "field of view" else f"kept SfM's {focal.sfm_px:.0f} px")
+        used = (f"used the {focal.px:.0f} px of the field-of-view guess instead of the {focal.sfm_px:.0f} px fitted"
+                if focal.source == "field of view" else f"kept the {focal.sfm_px:.0f} px fitted")
         lines.append(f"  warning     the clip does not pin down the focal length (9 in 10 of its points are seen from "
                      f"directions under {focal.parallax_deg:.1f} deg apart); {used}. A wrong focal length distorts "
                      "depth and shape: pass --intrinsics fx,fy,cx,cy (or --fov DEG) if you know the camera")

@@ -85,9 +85,9 @@ class SfmConfig:
     """Structure from motion with pycolmap: features, matching, mapping and the checks on the map."""
 
     poses: str = "colmap"
-    """Where the camera poses come from: "colmap" (structure from motion), "flow" (optimised with the
-    prior's depth on the dense optical flow, for clips no mapper explains: :mod:`cvd.flow_poses`) or
-    "auto" (COLMAP, and the flow where COLMAP fails with exit code 3)."""
+    """Where the camera poses come from: "colmap" (structure from motion), "flow" (bundle adjustment of
+    tracks from the dense optical flow, started from the prior's depth, for clips no mapper explains:
+    :mod:`cvd.flow_poses`) or "auto" (COLMAP, and the flow where COLMAP fails with exit code 3)."""
     camera_model: str = "auto"
     """COLMAP model of the one shared camera, or "auto": SIMPLE_RADIAL, and SIMPLE_PINHOLE too where
     that registers too few frames or its distortion is implausible for the frame (docs/pipeline.md)."""

@@ -675,7 +675,8 @@ def _cut_path(breaks: list[int], frames: Frames, tried: dict, root: Path) -> Cvd
         f"structure from motion (sfm stage) put the camera path in pieces: it jumps between frames {where} "
         f"(mappers tried: {', '.join(tried)}), and no piece holds enough of the clip's frames",
         hint="likely causes: parts of the clip that share few features (fast turns, blur); try a slower clip, "
-             "--poses flow (poses from the optical flow), or --set sfm.max_path_step=0 to accept the map anyway. "
+             "--set sfm.mapper=incremental, --poses flow (poses from the optical flow), or --set sfm.max_path_step=0 "
+             "to accept the map anyway. "
              f"The work folder {root} is kept for inspection",
         code=EXIT_RECONSTRUCTION,
     )

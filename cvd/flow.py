@@ -175,6 +175,14 @@ def match_exposure(img_ref: np.ndarray, img: np.ndarray) -> np.ndarray:
     return np.clip(img.astype(np.float32) * gain + 0.5, 0, 255).astype(np.uint8)
 
 
+def flow_both_ways(estimate, grey_a: np.ndarray, grey_b: np.ndarray, cfg: FlowConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Flow a -> b and b -> a (H, W, 2) of ``estimate`` (:func:`flow_estimator`), b's exposure matched to
+    a's first where ``cfg.match_exposure``."""
+    if cfg.match_exposure:
+        grey_b = match_exposure(grey_a, grey_b)
+    return estimate(grey_a, grey_b), estimate(grey_b, grey_a)
+
+
 def photometric_error(img_i: np.ndarray, img_j: np.ndarray, f_ij: np.ndarray) -> np.ndarray:
     """(H, W) mean absolute grey-level difference over 5x5 pixels between frame i
     and frame j warped back along f_ij (uint8 frames, 0-255 scale)."""

@@ -25,14 +25,14 @@ import cv2
 import numpy as np
 
 from .errors import EXIT_RECONSTRUCTION, CvdError
-from .flow import FlowConfig, flow_estimator, forward_backward_mask, match_exposure
+from .flow import FlowConfig, flow_both_ways, flow_estimator, forward_backward_mask
 from .frames import Frames
 from .geometry import fov_intrinsics, rescale_intrinsics
 from .inbetween import InbetweenConfig, pnp_pose
 from .interop.colmap import build_reconstruction
 from .pairs import hierarchical_pairs
 from .result import Cameras, FrameCamera, read_image, write_json_atomic
-from .sfm import FocalCheck, SfmConfig, pycolmap, quiet_colmap  # cvd/sfm.py imports cv2 before pycolmap (the other order crashes OpenCV)
+from .sfm import FocalCheck, SfmConfig, pycolmap, quiet_colmap, unit_median_depth_scale  # cvd/sfm.py imports cv2 before pycolmap (the other order crashes OpenCV)
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +89,7 @@ def pair_matches(greys: list[np.ndarray], pairs: list[tuple[int, int]], cfg: Flo
     """Both directions of each pair's forward-backward-consistent flow, sampled (:func:`sample_matches`)."""
     estimate, out = flow_estimator(cfg), []
     for i, j in pairs:
-        a, b = greys[i], match_exposure(greys[i], greys[j]) if cfg.match_exposure else greys[j]
-        f_ij, f_ji = estimate(a, b), estimate(b, a)
+        f_ij, f_ji = flow_both_ways(estimate, greys[i], greys[j], cfg)
         out.append(sample_matches(i, j, f_ij, forward_backward_mask(f_ij, f_ji, cfg.fb_abs_px, cfg.fb_rel)))
         out.append(sample_matches(j, i, f_ji, forward_backward_mask(f_ji, f_ij, cfg.fb_abs_px, cfg.fb_rel)))
     return out
@@ -142,14 +141,12 @@ def rotation_only(matches: list[Matches], K: np.ndarray, n: int) -> tuple[np.nda
     return poses, float(np.median(np.concatenate([r for _, r in fitted.values()])))
 
 
-def bundle_adjust(start: np.ndarray, depth: list[np.ndarray], K: np.ndarray, matches: list[Matches],
-                  fit_focal: bool) -> FlowPoses:
+def bundle_adjust(start: np.ndarray, grid_depth: np.ndarray, K: np.ndarray, matches: list[Matches],
+                  size: tuple[int, int], fit_focal: bool) -> FlowPoses:
     """COLMAP's bundle adjustment (Ceres, Cauchy loss) of the poses ``start`` (N, 4, 4), the sample-grid
-    points lifted with the prior's ``depth`` (:func:`lifted_points`) and, with ``fit_focal``, the focal
-    length of ``K`` (3, 3)."""
-    size = depth[0].shape[::-1]
-    u, v = sample_grid(size)
-    xyz, obs_frame, obs_point, obs_uv = lifted_points(start, K, np.stack([d[v, u] for d in depth]), matches, size)
+    points of (W, H) ``size`` images lifted with the prior's depth on the grid ``grid_depth`` (N, C)
+    (:func:`lifted_points`) and, with ``fit_focal``, the focal length of ``K`` (3, 3)."""
+    xyz, obs_frame, obs_point, obs_uv = lifted_points(start, K, grid_depth, matches, size)
     cams = Cameras(*size, "sfm", [FrameCamera(str(k), k, float(k), K, P, True) for k, P in enumerate(start)])
     observations = [(obs_point[obs_frame == k], obs_uv[obs_frame == k] + 0.5) for k in range(len(start))]
     rec = build_reconstruction(cams, [f"{k}.png" for k in range(len(start))], xyz, np.zeros((len(xyz), 3)), observations)
@@ -190,7 +187,10 @@ def estimate(matches: list[Matches], depth: list[np.ndarray], K: np.ndarray, fit
     ``turning`` says: the decision of an earlier estimate with the focal length fitted, which a wrong
     focal length does not fake). Returns the poses with their points, and the summary's figures."""
     start, placed = chain_poses(depth, K, matches)
-    full = bundle_adjust(start, depth, K, matches, fit_focal)
+    size = depth[0].shape[::-1]
+    u, v = sample_grid(size)
+    grid_depth = np.stack([d[v, u] for d in depth])
+    full = bundle_adjust(start, grid_depth, K, matches, size, fit_focal)
     parallax = translation_parallax(full)
     turning = bool(parallax < MIN_PARALLAX_PX) if turning is None else turning
     figures = {"rotation_only": turning, "parallax_px": round(parallax, 3), "residual_px": round(full.residual_px, 3),
@@ -199,9 +199,7 @@ def estimate(matches: list[Matches], depth: list[np.ndarray], K: np.ndarray, fit
         return full, {**figures, "focal_parallax_deg": round(triangulation_angle(full), 2)}
     turned, residual = rotation_only(matches, full.K, len(depth))
     figures["residual_px"] = round(residual, 3)
-    size = depth[0].shape[::-1]
-    u, v = sample_grid(size)
-    xyz, obs_frame, obs_point, _ = lifted_points(turned, full.K, np.stack([d[v, u] for d in depth]), matches, size)
+    xyz, obs_frame, obs_point, _ = lifted_points(turned, full.K, grid_depth, matches, size)
     # a turning camera's focal length shows in how far the frames' view directions turn
     span = np.degrees(np.arccos(np.clip(np.einsum("nij,ij->n", turned[:, :3, :3], turned[0, :3, :3]) - 1, -2, 2) / 2).max())
     poses = FlowPoses(full.K, turned, xyz, obs_frame, obs_point, figures["residual_px"])
@@ -303,10 +301,9 @@ def reconstruct(frames: Frames, cfg: SfmConfig, flow_cfg: FlowConfig,
 
 def _write(frames: Frames, poses: FlowPoses, root: Path) -> None:
     """The SfM stage's files (cvd/sfm.py), scaled so that the median depth of the points is 1."""
-    P, xyz = poses.cam_from_world.copy(), poses.xyz
-    z = np.einsum("mij,mj->mi", P[poses.obs_frame, :3, :3], xyz[poses.obs_point])[:, 2] + P[poses.obs_frame, 2, 3]
-    scale = 1.0 / float(np.median(z[z > 0]))
-    xyz, P[:, :3, 3] = xyz * scale, P[:, :3, 3] * scale
+    P = poses.cam_from_world.copy()
+    scale = unit_median_depth_scale(P, poses.xyz, poses.obs_frame, poses.obs_point)
+    xyz, P[:, :3, 3] = poses.xyz * scale, P[:, :3, 3] * scale
     (root / "images").mkdir()
     out_frames = []
     for k, f in enumerate(frames.frames):

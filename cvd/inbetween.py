@@ -25,7 +25,7 @@ from .finetune import FinetuneConfig, FinetuneResult
 from .finetune.clip import working_size
 from .finetune.objective import network_depth
 from .finetune.postprocess import fuse_views, sharpen_depth_edges
-from .flow import FlowConfig, flow_estimator, forward_backward_mask, match_exposure
+from .flow import FlowConfig, flow_both_ways, flow_estimator, forward_backward_mask
 from .frames import Frames
 from .progress import progress_bar
 from .prior import PriorConfig, PriorDepth, load_prior, predict_depth
@@ -117,9 +117,7 @@ def pnp_pose(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, flow:
 
 def _flow_both_ways(estimate, key_grey: np.ndarray, grey: np.ndarray, cfg: FlowConfig) -> tuple[np.ndarray, np.ndarray]:
     """Flow keyframe -> frame (H, W, 2) and where it passes the forward-backward check (H, W)."""
-    if cfg.match_exposure:
-        grey = match_exposure(key_grey, grey)
-    forward, backward = estimate(key_grey, grey), estimate(grey, key_grey)
+    forward, backward = flow_both_ways(estimate, key_grey, grey, cfg)
     return forward, forward_backward_mask(forward, backward, cfg.fb_abs_px, cfg.fb_rel)
 
 

@@ -682,6 +682,15 @@ def _cut_path(breaks: list[int], frames: Frames, tried: dict, root: Path) -> Cvd
     )
 
 
+def unit_median_depth_scale(cam_from_world: np.ndarray, xyz: np.ndarray, obs_frame: np.ndarray,
+                            obs_point: np.ndarray) -> float:
+    """The factor that makes the median depth of the points ``xyz`` (P, 3) over all their observations
+    (frame and point indices, (M,)) 1 in the cameras ``cam_from_world`` (N, 4, 4): the map's units."""
+    P = cam_from_world[obs_frame]
+    z = np.einsum("mj,mj->m", P[:, 2, :3], xyz[obs_point]) + P[:, 2, 3]
+    return 1.0 / float(np.median(z[z > 0])) if (z > 0).any() else 1.0
+
+
 def run(frames: Frames, work: Path, cfg: SfmConfig, upstream_key: str, threads: int = 0,
         poses_from_flow: Callable[[Path], dict] | None = None, inputs: dict | None = None) -> tuple[Reconstruction, str]:
     """Run (or reuse) the SfM stage on the frames stage's output; threads: 0 = all cores.
@@ -767,10 +776,8 @@ def reconstruct(frames: Frames, cfg: SfmConfig, root: Path, threads: int) -> dic
     xyz = np.asarray(xyz, float).reshape(-1, 3)
     obs_f, obs_p = np.asarray(obs_f, np.int64), np.asarray(obs_p, np.int64)
 
-    # scale: median depth of the sparse points over all their observations = 1
     P = np.stack([poses[k] for k in keep])
-    z = np.einsum("mij,mj->mi", P[obs_f][:, :3, :3], xyz[obs_p])[:, 2] + P[obs_f][:, 2, 3]
-    scale = 1.0 / float(np.median(z[z > 0])) if (z > 0).any() else 1.0
+    scale = unit_median_depth_scale(P, xyz, obs_f, obs_p)
     xyz *= scale
     P[:, :3, 3] *= scale
 

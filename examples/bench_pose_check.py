@@ -26,6 +26,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a complete cvd process output folder")
     args = parser.parse_args()
+    if not (args.run / "report.json").is_file() or not (args.run / "work" / "flow" / "index.json").is_file():
+        parser.error(f"{args.run} is not a finished cvd process folder with its work/ (report.json, work/flow)")
     report = json.loads((args.run / "report.json").read_text())
     rec = Reconstruction.load(args.run / "work" / "sfm")
     store = FlowStore(args.run / "work" / "flow")

@@ -56,7 +56,8 @@ def test_bundle_adjustment_recovers_poses_and_focal_from_exact_correspondences()
     K_guess[:2, :2] *= 1.05
     start, placed = flow_poses.chain_poses(list(prior), K_guess, matches)
     assert all(placed)
-    got = flow_poses.bundle_adjust(start, list(prior), K_guess, matches, fit_focal=True)
+    u, v = flow_poses.sample_grid(SIZE)
+    got = flow_poses.bundle_adjust(start, prior[:, v, u], K_guess, matches, SIZE, fit_focal=True)
     m = pose_metrics(got.cam_from_world, poses)
     assert m["rotation_error_deg_median"] < 0.05 and m["ate_percent"] < 1.0, m
     assert abs(got.K[0, 0] / K[0, 0] - 1) < 0.02 and got.residual_px < 0.05
@@ -69,7 +70,8 @@ def test_a_turning_camera_is_explained_by_its_rotations_alone():
     turned, residual = flow_poses.rotation_only(matches, K, len(poses))
     assert pose_metrics(turned, poses)["rotation_error_deg_median"] < 0.01 and residual < 0.01
     start, _ = flow_poses.chain_poses(list(depth * 0.7), K, matches)
-    adjusted = flow_poses.bundle_adjust(start, list(depth * 0.7), K, matches, fit_focal=False)
+    u, v = flow_poses.sample_grid(SIZE)
+    adjusted = flow_poses.bundle_adjust(start, depth[:, v, u] * 0.7, K, matches, SIZE, fit_focal=False)
     assert flow_poses.translation_parallax(adjusted) < 0.1 * flow_poses.MIN_PARALLAX_PX
 
 
